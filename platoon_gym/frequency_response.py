@@ -28,6 +28,13 @@ repeated with the settle time doubled, up to ``max_settle_time``; the settle
 time used is returned per frequency, and a final ``settling`` above the
 tolerance says the point did not settle.
 
+Batches. With ``env`` a mapping of PlatoonEnv kwargs, the frequencies of one
+call run as rows of one batch (:func:`platoon_gym.batch_rollout.batch_rollout`,
+each row its own duration and scenario_params), and the unsettled ones run
+again, with their settle times doubled, as further batches; a row equals the
+single-env run at its frequency, so the result is that of a callable ``env``
+building the same envs, which runs one env per frequency and settle time.
+
 Amplitude. Over the window the samples are fitted by linear least squares onto
 [sin(omega t), cos(omega t), 1] (a constant allows a policy with an offset);
 the amplitude is the norm of the (sin, cos) coefficients. Accelerations are
@@ -60,9 +67,11 @@ from typing import Any, Callable, Mapping, Sequence
 import gymnasium as gym
 import numpy as np
 
+from platoon_gym.batch_rollout import batch_rollout
 from platoon_gym.metrics import DEFAULT_NOISE_FLOORS, saturation_fraction
 from platoon_gym.rollout import Policy, rollout
 from platoon_gym.schema import POSITIVE, check_number
+from platoon_gym.trajectory import Trajectory
 
 #: default settle time [s]; see the module docstring
 DEFAULT_SETTLE_TIME = 40.0
@@ -167,17 +176,22 @@ def _ratios(amplitude: np.ndarray, floor: float) -> np.ndarray:
         return np.where(denominator >= floor, numerator / denominator, np.nan)
 
 
-def _make_env(env: EnvSpec, overrides: dict[str, Any]) -> gym.Env:
+def _check_env(env: EnvSpec) -> None:
     if isinstance(env, Mapping):
-        from platoon_gym.env import PlatoonEnv
-
         clash = sorted(set(env) & {"scenario", "scenario_params", "duration"})
         if clash:
             raise ValueError(f"env kwargs must not set {', '.join(clash)}: the frequency sweep chooses them")
+    elif not callable(env):
+        raise ValueError(f"env must be a mapping of PlatoonEnv kwargs or a callable taking keyword overrides, got {env!r}")
+
+
+def _make_env(env: EnvSpec, overrides: dict[str, Any]) -> gym.Env:
+    _check_env(env)
+    if isinstance(env, Mapping):
+        from platoon_gym.env import PlatoonEnv
+
         return PlatoonEnv(**{**env, **overrides})
-    if callable(env):
-        return env(**overrides)
-    raise ValueError(f"env must be a mapping of PlatoonEnv kwargs or a callable taking keyword overrides, got {env!r}")
+    return env(**overrides)
 
 
 def empirical_string_gain(
@@ -227,14 +241,23 @@ def empirical_string_gain(
     extra = {} if dt is None else {"dt": check_number("dt", dt, POSITIVE)}
     settle_tolerance = check_number("settle_tolerance", settle_tolerance, POSITIVE)
     limit = settle_time if max_settle_time is None else float(max_settle_time)
-    runs = []
-    for omega in w:
-        settle = settle_time
-        run = _measure(env, policy, float(omega), amplitude, settle, n_periods, extra, seed, label)
-        while run["settling"] > settle_tolerance and 2 * max(settle, 1.0) <= limit:  # NaN compares False
-            settle = 2 * max(settle, 1.0)
-            run = _measure(env, policy, float(omega), amplitude, settle, n_periods, extra, seed, label)
-        runs.append({**run, "settle_time": settle})
+    _check_env(env)
+    measure = _measure_batch if isinstance(env, Mapping) else _measure_each
+    # Every frequency runs at settle_time; those whose settling exceeds the tolerance run again with the settle
+    # time doubled (NaN compares False: a collided run is not repeated) until the next doubling would pass the limit.
+    settles = [settle_time] * w.size
+    runs: list[dict[str, Any]] = [{} for _ in range(w.size)]
+    pending = list(range(w.size))
+    while pending:
+        measured = measure(env, policy, [float(w[i]) for i in pending], amplitude, [settles[i] for i in pending],
+                           n_periods, extra, seed, label)
+        again = []
+        for i, run in zip(pending, measured):
+            runs[i] = {**run, "settle_time": settles[i]}
+            if run["settling"] > settle_tolerance and 2 * max(settles[i], 1.0) <= limit:
+                settles[i] = 2 * max(settles[i], 1.0)
+                again.append(i)
+        pending = again
     a_amp = np.stack([r["a_amp"] for r in runs])
     u_amp = np.stack([r["u_amp"] for r in runs])
     m = a_amp.shape[1]
@@ -249,18 +272,55 @@ def empirical_string_gain(
     )
 
 
-def _measure(env: EnvSpec, policy: Policy, omega: float, amplitude: float, settle_time: float, n_periods: int,
-             extra: dict[str, Any], seed: int, label: str) -> dict[str, Any]:
+def _overrides(omega: float, amplitude: float, settle_time: float, n_periods: int) -> dict[str, Any]:
+    """The env arguments of the run at ``omega``: the sinusoid, and settle_time + n_periods periods."""
+    period = 2 * math.pi / omega
+    return {"scenario": "sinusoid", "duration": settle_time + n_periods * period,
+            "scenario_params": {"amplitude": amplitude, "frequency": omega / (2 * math.pi), "start": 0.0}}
+
+
+def _measure_each(env: EnvSpec, policy: Policy, omegas: Sequence[float], amplitude: float,
+                  settle_times: Sequence[float], n_periods: int, extra: dict[str, Any], seed: int,
+                  label: str) -> list[dict[str, Any]]:
+    """One env per run (any ``env``): :func:`_analyse` of each."""
+    out = []
+    for omega, settle in zip(omegas, settle_times):
+        overrides = _overrides(omega, amplitude, settle, n_periods)
+        run_env = _make_env(env, {**overrides, **extra})
+        try:
+            traj = rollout(run_env, policy, seed=seed, label=label)
+        finally:
+            run_env.close()
+        out.append(_analyse(traj, omega, overrides["duration"], n_periods))
+    return out
+
+
+#: rows of one sweep batch at most: a batch records every row for as many steps as its longest run, and
+#: the low frequencies run long (4 periods at 0.01 rad/s are 2,500 s)
+MAX_BATCH_ROWS = 64
+
+
+def _measure_batch(env: Mapping[str, Any], policy: Policy, omegas: Sequence[float], amplitude: float,
+                   settle_times: Sequence[float], n_periods: int, extra: dict[str, Any], seed: int,
+                   label: str) -> list[dict[str, Any]]:
+    """The runs as rows of batches (a mapping ``env``): :func:`_analyse` of each row's episode, which
+    equals the single env's run (:func:`platoon_gym.batch_rollout.batch_rollout`)."""
+    out = []
+    for start in range(0, len(omegas), MAX_BATCH_ROWS):
+        rows = [_overrides(omega, amplitude, settle, n_periods)
+                for omega, settle in zip(omegas[start : start + MAX_BATCH_ROWS],
+                                         settle_times[start : start + MAX_BATCH_ROWS])]
+        # extra (dt) is shared by every row of a batch, so it joins the common arguments (as in {**env, **extra})
+        result = batch_rollout(policy, per_env_kwargs=rows, seeds=[seed] * len(rows), label=label,
+                               **{**env, **extra})
+        out += [_analyse(result.episode(k), omegas[start + k], row["duration"], n_periods)
+                for k, row in enumerate(rows)]
+    return out
+
+
+def _analyse(traj: Trajectory, omega: float, duration: float, n_periods: int) -> dict[str, Any]:
     """One run at one frequency: fitted amplitudes and phases (NaN after a collision) and diagnostics."""
     period = 2 * math.pi / omega
-    duration = settle_time + n_periods * period
-    overrides = {"scenario": "sinusoid", "duration": duration, **extra,
-                 "scenario_params": {"amplitude": amplitude, "frequency": omega / (2 * math.pi), "start": 0.0}}
-    run_env = _make_env(env, overrides)
-    try:
-        traj = rollout(run_env, policy, seed=seed, label=label)
-    finally:
-        run_env.close()
     m = traj.n_trucks
     out: dict[str, Any] = {"tau": np.asarray(traj.parameters["tau"]), "h": np.asarray(traj.parameters["h"]),
                            "dt": float(traj.dt), "collided": bool(np.asarray(traj.terminated)),

@@ -20,6 +20,7 @@ the gain differences between the controllers compared in the report.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -131,3 +132,42 @@ def test_bad_arguments_raise(kwargs, match):
     env = kwargs.pop("env", {"n_trucks": 3})
     with pytest.raises(ValueError, match=match):
         empirical_string_gain(env, make_baseline("acc"), **kwargs)
+
+
+def _assert_same_response(batched, sequential) -> None:
+    for field in dataclasses.fields(sequential):
+        a, b = getattr(batched, field.name), getattr(sequential, field.name)
+        if isinstance(b, np.ndarray):
+            assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=b.dtype.kind == "f"), field.name
+        else:
+            assert a == b, field.name
+
+
+@pytest.mark.parametrize(
+    "kwargs, policy, omegas, options",
+    [
+        # linear (nothing saturates): ACC's slow loops leave every run unsettled after 10 s, so they run again as
+        # later batches of fewer rows: 0.3 rad/s settles at 40 s, the others at 80 s, where 4 rad/s stops unsettled
+        ({"n_trucks": 5, "tau": 1.0, "h": 0.5, **UNSATURATED}, "acc", [0.3, 1.0, 2.0, 4.0],
+         dict(settle_time=10.0, max_settle_time=80.0)),
+        # saturating: +-0.4 m/s^2 followers behind a 1 m/s^2 sinusoid, heterogeneous tau, another dt
+        ({"n_trucks": 4, "tau": [0.5, 0.9, 0.6, 1.2], "h": 0.5, "u_max": 0.4, "u_min": -0.4}, "static_feedback",
+         [0.2, 0.7, 1.5, 3.0], dict(amplitude=1.0, settle_time=10.0, n_periods=3, dt=0.05)),
+    ],
+)
+def test_batched_frequencies_equal_one_env_per_frequency(kwargs, policy, omegas, options):
+    """A mapping env runs the frequencies as rows of batches; a callable env building the same PlatoonEnv runs one
+    env per frequency and settle time (the sequential path): every field of the result is the same, bit for bit."""
+    from platoon_gym.env import PlatoonEnv
+
+    dt = options.get("dt", 0.1)
+    baseline = make_baseline(policy, dt=dt)
+    batched = empirical_string_gain(kwargs, baseline, omegas, label=policy, **options)
+    sequential = empirical_string_gain(functools.partial(PlatoonEnv, **kwargs), baseline, omegas, label=policy,
+                                       **options)
+    _assert_same_response(batched, sequential)
+    if policy == "acc":  # the re-runs differed per frequency, and one point is left unsettled
+        np.testing.assert_array_equal(batched.settle_time, [40.0, 80.0, 80.0, 80.0])
+        assert batched.settling[-1] > batched.settle_tolerance
+    else:
+        assert batched.saturation.max() > 0.1 and batched.dt == 0.05
