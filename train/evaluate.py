@@ -7,9 +7,17 @@ platoon lengths x seeds, measure their string gains, and write a report.
     python -m platoon_gym.train.evaluate --seeds 0 1 2 --n-trucks 4 12 --no-gif
 
 Output folder: report.md, metrics.csv, metrics.json, results.jsonl (one line
-per finished episode, written as it finishes, so an interrupted run loses
-nothing), figures/*.png and optional gifs/*.gif (see :mod:`train.report`).
+per finished episode, written as its batch finishes, so an interrupted run
+keeps what is done, and put in suite order when the run ends), figures/*.png
+and optional gifs/*.gif (see :mod:`train.report`).
 Ctrl-C stops the run and writes the report of what is done, flagged partial.
+
+Batches: the cases that can share a batch (the same :data:`platoon_gym.config.ROW_SHARED`
+settings, in practice the same length) run per policy as rows of
+:func:`platoon_gym.batch_rollout.batch_rollout`, at most :data:`MAX_BATCH_ROWS`
+at a time, and every frequency sweep as batches too; a row equals the single
+env's episode, so the numbers are those of one env per case (``batched=False``
+runs it so).
 
 The suites (scenarios, orderings, limits, lengths, seeds, sweeps) are data in
 :mod:`train.suites`; ``--suite beyond`` runs the neighbourhood of the case
@@ -20,7 +28,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -29,14 +39,19 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import yaml
 
+from platoon_gym.baselines.policy import validate_observation
+from platoon_gym.batch_rollout import batch_rollout
+from platoon_gym.config import ROW_SHARED
 from platoon_gym.env import PlatoonEnv
 from platoon_gym.frequency_response import FrequencyResponse, empirical_string_gain
 from platoon_gym.metrics import episode_metrics
+from platoon_gym.observation import N_FEATURES
 from platoon_gym.rollout import rollout
 from platoon_gym.train import report
-from platoon_gym.train.policies import load_policy
+from platoon_gym.train.policies import LearnedPolicy, load_policy
 from platoon_gym.train.report import json_safe
 from platoon_gym.train.suites import SUITES, Case, Suite, case_env_kwargs, get_suite, suite_cases
+from platoon_gym.vector_env import env_config
 
 #: analytic baselines evaluated by default; pretrained runs found by :func:`default_policies` are added
 DEFAULT_BASELINES = ("cacc", "static_feedback", "acc")
@@ -86,7 +101,102 @@ def load_policies(specs: Sequence[str], dt: float) -> dict[str, Any]:
     return policies
 
 
+class EnvByEnv:
+    """A learned policy's ``predict`` on a batch of envs that gives every env the actions it gets alone.
+
+    torch's float32 matmul (MKL on CPU) rounds a row's result differently with the number of rows in the
+    call: the one-output layer of a local policy for any count, every layer for a one-row call (a
+    centralised policy's single env). So the whole batch in one network call would not reproduce the
+    numbers of one env at a time; here each env's rows go through the network in a call of their own,
+    with the single env's shape. For SB3's Gaussian actor-critic (PPO, A2C) with a plain MLP the layers
+    are called directly, as the torch functions their modules call (SB3's ``predict`` costs ~0.2 ms a
+    call, a module call more than these small products; deterministic, SB3's action is the actor's mean,
+    clipped to the action space, as here); any other model calls the policy's ``predict`` once per env.
+    The analytic baselines compute row by row in numpy and need no wrapper.
+    """
+
+    stateful = False
+
+    def __init__(self, policy: LearnedPolicy) -> None:
+        self.policy = policy
+        self.name = policy.name
+        self._actor = policy.model.policy
+        self._layers = self._plain_layers(self._actor)
+
+    @staticmethod
+    def _plain_layers(sb3: Any) -> list[tuple[Callable, tuple]] | None:
+        """The actor's layers in call order (forward_actor's policy_net, then action_net) as (torch function,
+        its parameters) when the deterministic action is exactly action_net(policy_net(flatten(obs))) of plain
+        Linear / Tanh / ReLU modules without hooks; else None."""
+        import torch as th
+        from stable_baselines3.common.distributions import DiagGaussianDistribution
+        from stable_baselines3.common.policies import ActorCriticPolicy
+        from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
+
+        if not (isinstance(sb3, ActorCriticPolicy) and isinstance(sb3.action_dist, DiagGaussianDistribution)
+                and not sb3.use_sde and not sb3.squash_output and type(sb3.pi_features_extractor) is FlattenExtractor
+                and type(sb3.mlp_extractor) is MlpExtractor and type(sb3.mlp_extractor.policy_net) is th.nn.Sequential):
+            return None
+        layers = []
+        for module in [*sb3.mlp_extractor.policy_net, sb3.action_net]:
+            if module._forward_hooks or module._forward_pre_hooks:
+                return None
+            if type(module) is th.nn.Linear:
+                layers.append((th.nn.functional.linear, (module.weight, module.bias)))
+            elif type(module) is th.nn.Tanh:
+                layers.append((th.tanh, ()))
+            elif type(module) is th.nn.ReLU and not module.inplace:
+                layers.append((th.relu, ()))
+            else:
+                return None
+        return layers
+
+    def __repr__(self) -> str:
+        return repr(self.policy)
+
+    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, None]:
+        obs = np.asarray(observation)
+        policy = self.policy
+        if obs.ndim != 3:  # one env (or a shape the policy itself rejects)
+            return policy.predict(observation, state, episode_start, deterministic)
+        wrong_length = policy.setup != "local" and obs.shape[-2] != policy.n_followers
+        if self._layers is None or not deterministic or wrong_length:  # wrong_length: the policy's own error
+            return np.stack([policy.predict(one, None, None, deterministic)[0] for one in obs]), None
+        import torch as th
+
+        obs = validate_observation(obs)
+        # the rows of one env's network call: a local policy maps each follower row alone, but a single env
+        # calls it with all of its followers at once; a centralised one takes an env as one row
+        local = policy.setup == "local"
+        x = policy._network_input(obs.reshape(-1, 1 if local else policy.n_followers, N_FEATURES))  # elementwise
+        actor = self._actor
+        if actor.training:  # as SB3's predict (set_training_mode walks every module: only when needed)
+            actor.set_training_mode(False)
+        with th.no_grad():
+            # flattening is a reshape: done once for all rows; each env's slice then runs the network alone
+            features = th.flatten(th.as_tensor(x, device=actor.device).float(), start_dim=1)
+            means = []
+            for h in features.split(obs.shape[1] if local else 1):
+                for layer, parameters in self._layers:
+                    h = layer(h, *parameters)
+                means.append(h)
+        space = actor.action_space
+        network = np.clip(th.cat(means).cpu().numpy().reshape((-1, *space.shape)), space.low, space.high)
+        return np.asarray(policy.io.env_action(network.reshape(obs.shape[:-1]), obs), dtype=np.float64), None
+
+
+def batch_runner(policy: Any) -> Any:
+    """The object whose batched ``predict`` equals ``policy``'s env by env (:class:`EnvByEnv` for a learned policy)."""
+    return EnvByEnv(policy) if isinstance(policy, LearnedPolicy) else policy
+
+
 # --- the run ------------------------------------------------------------------------------
+
+#: rows of one batch at most: a group of cases larger than this runs as several batches, so that the progress
+#: bar moves and an interrupt loses little; the recorded trajectories of a batch take
+#: rows x steps x trucks x 12 float64 (128 x 401 x 10 x 12 x 8 B = 49 MB)
+MAX_BATCH_ROWS = 128
 
 
 @dataclasses.dataclass
@@ -108,13 +218,61 @@ class Evaluation:
     errors: list[str] = dataclasses.field(default_factory=list)  # sweeps / animations a policy could not run
 
 
+def case_record(case: Case, name: str, traj: Any) -> dict[str, Any]:
+    """The record of one finished episode: case fields + :func:`episode_metrics` + the realised tau."""
+    return {"policy": name, "case": case.id, **dataclasses.asdict(case), "status": "ok", "error": "",
+            **episode_metrics(traj), "tau": np.asarray(traj.parameters["tau"]).tolist()}
+
+
+def error_record(case: Case, name: str, exc: Exception) -> dict[str, Any]:
+    """The record of an episode the policy could not drive."""
+    return {"policy": name, "case": case.id, **dataclasses.asdict(case), "status": "error",
+            "error": f"{type(exc).__name__}: {exc}"}
+
+
 def run_case(case: Case, policy: Any, name: str, dt: float, env: PlatoonEnv | None = None) -> tuple[dict, Any]:
-    """One episode: (record = case fields + :func:`episode_metrics`, trajectory)."""
+    """One episode in one env: (record = case fields + :func:`episode_metrics`, trajectory)."""
     env = env if env is not None else PlatoonEnv(**case_env_kwargs(case, dt))
     traj = rollout(env, policy, seed=case.seed, label=name)
-    record = {"policy": name, "case": case.id, **dataclasses.asdict(case), "status": "ok", "error": "",
-              **episode_metrics(traj), "tau": np.asarray(traj.parameters["tau"]).tolist()}
-    return record, traj
+    return case_record(case, name, traj), traj
+
+
+def case_batches(cases: Sequence[Case], dt: float, max_rows: int = MAX_BATCH_ROWS) -> list[tuple[dict, list[int]]]:
+    """(shared PlatoonEnv arguments, indices into ``cases``) of every batch: the cases grouped by the
+    settings that the rows of one batch share (:data:`platoon_gym.config.ROW_SHARED`, as validated),
+    each group in suite order and cut into batches of at most ``max_rows``; groups in order of first case.
+    A case whose arguments are invalid raises here, as its env would."""
+    if isinstance(max_rows, bool) or not isinstance(max_rows, (int, np.integer)) or max_rows < 1:
+        raise ValueError(f"max_rows must be an integer >= 1, got {max_rows!r}")
+    groups: dict[tuple, list[int]] = {}
+    for i, case in enumerate(cases):
+        groups.setdefault(env_config(case_env_kwargs(case, dt)).shared(), []).append(i)
+    return [(dict(zip(ROW_SHARED, shared)), rows[k : k + max_rows])
+            for shared, rows in groups.items() for k in range(0, len(rows), max_rows)]
+
+
+def _run_batch(policy: Any, name: str, cases: Sequence[Case], shared: dict,
+               dt: float) -> Iterable[tuple[dict[str, Any], Any]]:
+    """(record, trajectory or None) of every case of one batch, in order: a policy that cannot drive the
+    batch (e.g. a centralised one on another length) gives every case an error record with its message."""
+    try:
+        result = batch_rollout(policy, per_env_kwargs=[case_env_kwargs(case, dt) for case in cases],
+                               seeds=[case.seed for case in cases], label=name, **shared)
+    except KeyboardInterrupt:
+        raise
+    except Exception as exc:
+        for case in cases:
+            yield error_record(case, name, exc), None
+        return
+    for i, case in enumerate(cases):
+        traj = result.episode(i)
+        try:
+            record = case_record(case, name, traj)
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # metrics of this episode undefined: the one case fails, as in its own env
+            record, traj = error_record(case, name, exc), None
+        yield record, traj
 
 
 def evaluate(
@@ -128,9 +286,12 @@ def evaluate(
     progress: bool = False,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
     command: str = "",
+    batched: bool = True,
 ) -> Evaluation:
     """Run the suite for every policy, write results.jsonl as it goes and the report at the end
-    (also after Ctrl-C, flagged partial). ``on_episode(record)`` is called after each episode."""
+    (also after Ctrl-C, flagged partial). ``on_episode(record)`` is called after each episode.
+    ``batched``: the cases and sweeps as batches (the default), or one env per case and per
+    frequency, as before batching (the same numbers, slower)."""
     from tqdm import tqdm
 
     suite_name = suite if isinstance(suite, str) else "custom"
@@ -142,42 +303,60 @@ def evaluate(
         if trained - set(suite_obj.n_trucks):
             suite_obj = dataclasses.replace(suite_obj, n_trucks=tuple(sorted(set(suite_obj.n_trucks) | trained)))
     out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
     cases = suite_cases(suite_obj)
+    plan = case_batches(cases, suite_obj.dt) if batched else None  # a bad case raises before anything is written
+    out.mkdir(parents=True, exist_ok=True)
     keep = set(suite_obj.figure_cases) | ({suite_obj.gif_case} if suite_obj.gif_case else set())
     result = Evaluation(suite_name, suite_obj, loaded, specs, [], {}, {}, len(cases), command=command)
+    # suite order of the records (case-major, then policy), whatever order the batches finish in
+    position = {(name, case.id): i * len(loaded) + k for i, case in enumerate(cases) for k, name in enumerate(loaded)}
     n_sweep_runs = sum(len(s.omegas) for s in suite_obj.sweeps) * len(loaded)
     start = time.perf_counter()
     bar = tqdm(total=len(cases) * len(loaded) + n_sweep_runs, disable=not progress, unit="run", dynamic_ncols=True)
     try:
         with open(out / "results.jsonl", "w") as log:
-            for case in cases:
-                env = PlatoonEnv(**case_env_kwargs(case, suite_obj.dt))
-                for name, policy in loaded.items():
-                    bar.set_description(f"{name} {case.id}")
-                    try:
-                        record, traj = run_case(case, policy, name, suite_obj.dt, env)
-                    except KeyboardInterrupt:
-                        raise
-                    except Exception as exc:  # a policy that cannot drive this case (e.g. a fixed length)
-                        record, traj = {"policy": name, "case": case.id, **dataclasses.asdict(case),
-                                        "status": "error", "error": f"{type(exc).__name__}: {exc}"}, None
-                    if traj is not None and case.id in keep:
-                        result.trajectories[(name, case.id)] = traj
-                    result.records.append(record)
-                    log.write(json.dumps(json_safe(record)) + "\n")
-                    log.flush()
-                    bar.update()
-                    if on_episode is not None:
-                        on_episode(record)
+            def done(record: dict[str, Any], traj: Any, case: Case) -> None:
+                if traj is not None and case.id in keep:
+                    result.trajectories[(record["policy"], case.id)] = traj
+                result.records.append(record)
+                log.write(json.dumps(json_safe(record)) + "\n")
+                bar.update()
+                if on_episode is not None:
+                    on_episode(record)
+
+            if plan is not None:
+                runners = {name: batch_runner(policy) for name, policy in loaded.items()}
+                # batch-major, then policy: an interrupted run has every policy on the same first cases
+                for shared, rows in plan:
+                    batch = [cases[i] for i in rows]
+                    for name, runner in runners.items():
+                        bar.set_description(f"{name} {len(batch)} cases of {shared['n_trucks']} trucks")
+                        for case, (record, traj) in zip(batch, _run_batch(runner, name, batch, shared, suite_obj.dt)):
+                            done(record, traj, case)
+                        log.flush()
+            else:
+                for case in cases:
+                    env = PlatoonEnv(**case_env_kwargs(case, suite_obj.dt))
+                    for name, policy in loaded.items():
+                        bar.set_description(f"{name} {case.id}")
+                        try:
+                            record, traj = run_case(case, policy, name, suite_obj.dt, env)
+                        except KeyboardInterrupt:
+                            raise
+                        except Exception as exc:  # a policy that cannot drive this case (e.g. a fixed length)
+                            record, traj = error_record(case, name, exc), None
+                        done(record, traj, case)
+                        log.flush()
             for sweep in suite_obj.sweeps:
                 for name, policy in loaded.items():
                     bar.set_description(f"{name} sweep {sweep.name}")
+                    # a mapping runs the frequencies as batches, a callable one env per frequency
+                    env = dict(sweep.env) if batched else functools.partial(PlatoonEnv, **sweep.env)
                     try:
                         result.sweeps.setdefault(sweep.name, {})[name] = empirical_string_gain(
-                            dict(sweep.env), policy, sweep.omegas, amplitude=sweep.amplitude, dt=suite_obj.dt,
-                            settle_time=sweep.settle_time, n_periods=sweep.n_periods,
-                            max_settle_time=sweep.max_settle_time, label=name)
+                            env, batch_runner(policy) if batched else policy, sweep.omegas,
+                            amplitude=sweep.amplitude, dt=suite_obj.dt, settle_time=sweep.settle_time,
+                            n_periods=sweep.n_periods, max_settle_time=sweep.max_settle_time, label=name)
                     except KeyboardInterrupt:
                         raise
                     except Exception as exc:
@@ -188,12 +367,25 @@ def evaluate(
         print("\ninterrupted: writing the report of what is done so far", file=sys.stderr)
     finally:
         bar.close()
+        _in_suite_order(result, position, out / "results.jsonl")
     result.wall_time = time.perf_counter() - start
     if progress:
         print("writing the report (tables, figures, animations) ...", file=sys.stderr)
     result.files = report.write_report(result, out, gifs=gifs and not result.partial)
     result.files["results.jsonl"] = out / "results.jsonl"
     return result
+
+
+def _in_suite_order(result: Evaluation, position: dict[tuple[str, str], int], path: Path) -> None:
+    """Records, kept trajectories and results.jsonl in suite order (case-major, then policy: the order of
+    one env per case), whatever order the batches finished in; results.jsonl is replaced whole, so an
+    interrupt while it is written leaves the file as it was."""
+    result.records.sort(key=lambda r: position[(r["policy"], r["case"])])
+    result.trajectories = dict(sorted(result.trajectories.items(), key=lambda item: position[item[0]]))
+    partial = path.with_name(path.name + ".partial")
+    with open(partial, "w") as f:
+        f.writelines(json.dumps(json_safe(record)) + "\n" for record in result.records)
+    os.replace(partial, path)
 
 
 def build_parser() -> argparse.ArgumentParser:
