@@ -377,3 +377,114 @@ def test_baseline_options_on_the_command_line():
         ev.load_policies(["static_feedback:margin"], dt=0.1)
     with pytest.raises(ValueError, match="unknown option.*marg"):
         ev.load_policies(["static_feedback:marg=2"], dt=0.1)
+
+
+# --- batched evaluation = one env per case ----------------------------------------------------------
+
+
+def _without_run_fields(path: Path) -> dict:
+    """metrics.json without what differs between two runs of the same numbers: wall time and command."""
+    data = json.loads(path.read_text())
+    del data["meta"]["wall_time_s"], data["meta"]["command"]
+    return data
+
+
+def _identical(a, b) -> bool:
+    """Equal bit for bit: arrays (NaN where NaN, same dtype and shape; a numpy scalar as a 0-d array), dicts
+    of them, or plain values."""
+    if isinstance(b, dict):
+        return isinstance(a, dict) and a.keys() == b.keys() and all(_identical(a[k], b[k]) for k in b)
+    if isinstance(b, (np.ndarray, np.generic)):
+        a, b = np.asarray(a), np.asarray(b)
+        return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=b.dtype.kind == "f")
+    return type(a) is type(b) and a == b
+
+
+def test_batched_evaluation_equals_one_env_per_case(tmp_path, monkeypatch):
+    """The batched run (cases as rows of batches, cut small here so that each length's group is several
+    batches, and sweeps as batches) against the sequential one (one env per case and per frequency): every
+    record field, the record order, the kept trajectories, the sweeps and every file of numbers are the same.
+    The policies: baselines, the shipped local policy (its network runs env by env, EnvByEnv) and a
+    centralised policy for 2 followers, which drives the 3-truck cases and fails on the 4-truck ones."""
+    from stable_baselines3 import PPO
+
+    PPO("MlpPolicy", PlatoonEnv(n_trucks=3), n_steps=16, batch_size=16, seed=0, device="cpu").save(tmp_path / "central")
+    suite = suites.Suite(scenarios=("thesis", "emergency_brake"), orderings=("descending", "descending_even_h0.3"),
+                         limits=("tight", "weak_followers"), n_trucks=(3, 4), seeds=(0, 1),
+                         sweeps=suites.SUITES["quick"].sweeps,
+                         figure_cases=("emergency_brake/descending_even_h0.3/weak_followers/n3/s0",))
+    specs = ["cacc", "acc", str(ROOT / "pretrained" / "ppo_local_heterogeneous"), str(tmp_path / "central.zip")]
+    monkeypatch.setattr(ev, "MAX_BATCH_ROWS", 5)
+    cases = suites.suite_cases(suite)
+    assert [len(rows) for _, rows in ev.case_batches(cases, suite.dt)] == [5, 5, 5, 1] * 2  # 16 per length
+    batched = ev.evaluate(specs, suite, output=tmp_path / "batched", gifs=False)
+    sequential = ev.evaluate(specs, suite, output=tmp_path / "sequential", gifs=False, batched=False)
+
+    names = list(sequential.policies)
+    assert [(r["case"], r["policy"]) for r in sequential.records] == [(c.id, n) for c in cases for n in names]
+    assert len(batched.records) == len(sequential.records)
+    for got, want in zip(batched.records, sequential.records):
+        assert got.keys() == want.keys() and all(_same(got[k], want[k]) for k in want), (want["policy"], want["case"])
+    failed = [r for r in sequential.records if r["status"] != "ok"]
+    assert {(r["policy"], r["n_trucks"]) for r in failed} == {("central", 4)} and len(failed) == 16
+    assert "trained on 2 followers" in failed[0]["error"]
+    ok = [r for r in sequential.records if r["status"] == "ok"]
+    assert any(r["collided"] for r in ok) and len({r["n_steps"] for r in ok}) > 2  # early ends in the batches
+    assert list(batched.trajectories) == list(sequential.trajectories) and len(sequential.trajectories) == 4
+    for key, traj in sequential.trajectories.items():
+        for field in dataclasses.fields(traj):
+            a, b = getattr(batched.trajectories[key], field.name), getattr(traj, field.name)
+            assert _identical(a, b), (key, field.name)
+    assert batched.sweeps.keys() == sequential.sweeps.keys()
+    for sweep, by_policy in sequential.sweeps.items():
+        assert list(batched.sweeps[sweep]) == list(by_policy) == names[:3]  # central cannot drive the 4-truck sweep
+        for name, response in by_policy.items():
+            assert json.dumps(batched.sweeps[sweep][name].to_dict()) == json.dumps(response.to_dict()), (sweep, name)
+    assert batched.errors == sequential.errors and len(sequential.errors) == 1
+    for name in ("results.jsonl", "metrics.csv"):
+        assert (tmp_path / "batched" / name).read_text() == (tmp_path / "sequential" / name).read_text(), name
+    assert _without_run_fields(tmp_path / "batched" / "metrics.json") == _without_run_fields(
+        tmp_path / "sequential" / "metrics.json")
+
+
+def _observations(n_trucks: int, n_envs: int, steps: int) -> list[np.ndarray]:
+    """Batched observations (n_envs, n_trucks - 1, 12) of heterogeneous platoons under random actions."""
+    from platoon_gym.vector_env import PlatoonVectorEnv
+
+    envs = PlatoonVectorEnv(n_envs, n_trucks=n_trucks, randomize={"tau": (0.4, 1.2)}, scenario="random")
+    obs, _ = envs.reset(seed=0)
+    rng, out = np.random.default_rng(0), [obs]
+    for _ in range(steps):
+        obs, *_ = envs.step(rng.uniform(-1, 1, envs.action_space.shape).astype(np.float32))
+        out.append(obs)
+    return out
+
+
+@pytest.mark.parametrize("setup", ["local", "centralised"])
+def test_env_by_env_predict_equals_each_env_alone(tmp_path, setup):
+    """A learned policy on a batch of envs (EnvByEnv) gives every env exactly the actions that env gets on its own,
+    although torch's matmul rounds differently with the number of rows in a call (shown here too)."""
+    from stable_baselines3 import PPO
+
+    from platoon_gym.train.policies import load_policy
+
+    if setup == "local":
+        policy = load_policy(str(ROOT / "pretrained" / "ppo_local_heterogeneous"), dt=0.1)
+        lengths = (4, 6, 10)
+    else:
+        PPO("MlpPolicy", PlatoonEnv(n_trucks=4), n_steps=16, batch_size=16, seed=1, device="cpu").save(tmp_path / "c")
+        policy = load_policy(str(tmp_path / "c.zip"), dt=0.1)
+        lengths = (4,)
+    runner = ev.batch_runner(policy)
+    assert isinstance(runner, ev.EnvByEnv) and runner._layers is not None  # the direct path, not the fallback
+    whole_batch_differs = False
+    for n_trucks in lengths:
+        for obs in _observations(n_trucks, n_envs=37, steps=20):
+            alone = np.stack([policy.predict(one)[0] for one in obs])
+            np.testing.assert_array_equal(runner.predict(obs)[0], alone)
+            whole_batch_differs |= not np.array_equal(policy.predict(obs)[0], alone)
+    assert whole_batch_differs  # the reason for EnvByEnv: one call for the whole batch does not reproduce it
+    np.testing.assert_array_equal(runner.predict(obs[0])[0], policy.predict(obs[0])[0])  # one env: the policy itself
+    if setup == "centralised":
+        with pytest.raises(ValueError, match="trained on 3 followers"):
+            runner.predict(_observations(5, n_envs=2, steps=0)[0])

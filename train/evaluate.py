@@ -237,11 +237,12 @@ def run_case(case: Case, policy: Any, name: str, dt: float, env: PlatoonEnv | No
     return case_record(case, name, traj), traj
 
 
-def case_batches(cases: Sequence[Case], dt: float, max_rows: int = MAX_BATCH_ROWS) -> list[tuple[dict, list[int]]]:
+def case_batches(cases: Sequence[Case], dt: float, max_rows: int | None = None) -> list[tuple[dict, list[int]]]:
     """(shared PlatoonEnv arguments, indices into ``cases``) of every batch: the cases grouped by the
     settings that the rows of one batch share (:data:`platoon_gym.config.ROW_SHARED`, as validated),
-    each group in suite order and cut into batches of at most ``max_rows``; groups in order of first case.
-    A case whose arguments are invalid raises here, as its env would."""
+    each group in suite order and cut into batches of at most ``max_rows`` (None: :data:`MAX_BATCH_ROWS`);
+    groups in order of first case. A case whose arguments are invalid raises here, as its env would."""
+    max_rows = MAX_BATCH_ROWS if max_rows is None else max_rows
     if isinstance(max_rows, bool) or not isinstance(max_rows, (int, np.integer)) or max_rows < 1:
         raise ValueError(f"max_rows must be an integer >= 1, got {max_rows!r}")
     groups: dict[tuple, list[int]] = {}
