@@ -34,6 +34,8 @@ each row its own duration and scenario_params), and the unsettled ones run
 again, with their settle times doubled, as further batches; a row equals the
 single-env run at its frequency, so the result is that of a callable ``env``
 building the same envs, which runs one env per frequency and settle time.
+:func:`empirical_string_gains` measures several platoons with the same policy
+and settings in the same batches.
 
 Amplitude. Over the window the samples are fitted by linear least squares onto
 [sin(omega t), cos(omega t), 1] (a constant allows a policy with an offset);
@@ -68,10 +70,12 @@ import gymnasium as gym
 import numpy as np
 
 from platoon_gym.batch_rollout import batch_rollout
+from platoon_gym.config import ROW_SHARED
 from platoon_gym.metrics import DEFAULT_NOISE_FLOORS, saturation_fraction
 from platoon_gym.rollout import Policy, rollout
 from platoon_gym.schema import POSITIVE, check_number
 from platoon_gym.trajectory import Trajectory
+from platoon_gym.vector_env import env_config
 
 #: default settle time [s]; see the module docstring
 DEFAULT_SETTLE_TIME = 40.0
@@ -229,6 +233,44 @@ def empirical_string_gain(
             is the same platoon at every frequency).
         label: stored in the result.
     """
+    _check_env(env)
+    return _gains([env], policy, omegas, amplitude, settle_time, n_periods, settle_tolerance, max_settle_time, dt,
+                  seed, label)[0]
+
+
+def empirical_string_gains(
+    envs: Sequence[Mapping[str, Any]],
+    policy: Policy,
+    omegas: Sequence[float] | np.ndarray,
+    *,
+    amplitude: float = 0.5,
+    settle_time: float = DEFAULT_SETTLE_TIME,
+    n_periods: int = DEFAULT_N_PERIODS,
+    settle_tolerance: float = DEFAULT_SETTLE_TOLERANCE,
+    max_settle_time: float | None = DEFAULT_MAX_SETTLE_TIME,
+    dt: float | None = None,
+    seed: int = 0,
+    label: str = "",
+) -> list[FrequencyResponse]:
+    """:func:`empirical_string_gain` of ``policy`` on each of ``envs`` (mappings of PlatoonEnv kwargs) with
+    the same settings, one response per env: the frequencies of every env run as rows of the same batches
+    (envs that cannot share a batch, e.g. of another length, in batches of their own), so two platoons cost
+    about the steps of one."""
+    if isinstance(envs, Mapping) or not isinstance(envs, Sequence) or not envs:
+        raise ValueError(f"envs must be a non-empty list of mappings of PlatoonEnv kwargs, got {envs!r}")
+    for env in envs:
+        if not isinstance(env, Mapping):
+            raise ValueError(f"envs must be mappings of PlatoonEnv kwargs (a callable env: empirical_string_gain), "
+                             f"got {env!r}")
+        _check_env(env)
+    return _gains(list(envs), policy, omegas, amplitude, settle_time, n_periods, settle_tolerance, max_settle_time,
+                  dt, seed, label)
+
+
+def _gains(envs: list[EnvSpec], policy: Policy, omegas: Sequence[float] | np.ndarray, amplitude: float,
+           settle_time: float, n_periods: int, settle_tolerance: float, max_settle_time: float | None,
+           dt: float | None, seed: int, label: str) -> list[FrequencyResponse]:
+    """The responses on ``envs`` (all mappings, or one callable); arguments as :func:`empirical_string_gain`'s."""
     w = np.asarray(omegas, dtype=float)
     if w.ndim != 1 or w.size < 1 or not np.all(np.isfinite(w) & (w > 0)):
         raise ValueError(f"omegas must be a non-empty 1-D sequence of finite frequencies > 0 [rad/s], got {omegas!r}")
@@ -241,23 +283,30 @@ def empirical_string_gain(
     extra = {} if dt is None else {"dt": check_number("dt", dt, POSITIVE)}
     settle_tolerance = check_number("settle_tolerance", settle_tolerance, POSITIVE)
     limit = settle_time if max_settle_time is None else float(max_settle_time)
-    _check_env(env)
-    measure = _measure_batch if isinstance(env, Mapping) else _measure_each
-    # Every frequency runs at settle_time; those whose settling exceeds the tolerance run again with the settle
-    # time doubled (NaN compares False: a collided run is not repeated) until the next doubling would pass the limit.
-    settles = [settle_time] * w.size
-    runs: list[dict[str, Any]] = [{} for _ in range(w.size)]
-    pending = list(range(w.size))
+    measure = _measure_batch if isinstance(envs[0], Mapping) else _measure_each
+    # A run is (env, frequency). Every run goes at settle_time; those whose settling exceeds the tolerance go
+    # again with the settle time doubled (NaN compares False: a collided run is not repeated) until the next
+    # doubling would pass the limit.
+    keys = [(e, j) for e in range(len(envs)) for j in range(w.size)]
+    settles = dict.fromkeys(keys, settle_time)
+    runs: dict[tuple[int, int], dict[str, Any]] = {}
+    pending = keys
     while pending:
-        measured = measure(env, policy, [float(w[i]) for i in pending], amplitude, [settles[i] for i in pending],
-                           n_periods, extra, seed, label)
+        measured = measure([(envs[e], float(w[j]), settles[e, j]) for e, j in pending], policy, amplitude, n_periods,
+                           extra, seed, label)
         again = []
-        for i, run in zip(pending, measured):
-            runs[i] = {**run, "settle_time": settles[i]}
-            if run["settling"] > settle_tolerance and 2 * max(settles[i], 1.0) <= limit:
-                settles[i] = 2 * max(settles[i], 1.0)
-                again.append(i)
+        for key, run in zip(pending, measured):
+            runs[key] = {**run, "settle_time": settles[key]}
+            if run["settling"] > settle_tolerance and 2 * max(settles[key], 1.0) <= limit:
+                settles[key] = 2 * max(settles[key], 1.0)
+                again.append(key)
         pending = again
+    return [_response(w, [runs[e, j] for j in range(w.size)], amplitude, n_periods, settle_tolerance, label)
+            for e in range(len(envs))]
+
+
+def _response(w: np.ndarray, runs: list[dict[str, Any]], amplitude: float, n_periods: int, settle_tolerance: float,
+              label: str) -> FrequencyResponse:
     a_amp = np.stack([r["a_amp"] for r in runs])
     u_amp = np.stack([r["u_amp"] for r in runs])
     m = a_amp.shape[1]
@@ -279,12 +328,14 @@ def _overrides(omega: float, amplitude: float, settle_time: float, n_periods: in
             "scenario_params": {"amplitude": amplitude, "frequency": omega / (2 * math.pi), "start": 0.0}}
 
 
-def _measure_each(env: EnvSpec, policy: Policy, omegas: Sequence[float], amplitude: float,
-                  settle_times: Sequence[float], n_periods: int, extra: dict[str, Any], seed: int,
-                  label: str) -> list[dict[str, Any]]:
+Run = tuple[EnvSpec, float, float]  # (env, omega [rad/s], settle time [s])
+
+
+def _measure_each(runs: Sequence[Run], policy: Policy, amplitude: float, n_periods: int, extra: dict[str, Any],
+                  seed: int, label: str) -> list[dict[str, Any]]:
     """One env per run (any ``env``): :func:`_analyse` of each."""
     out = []
-    for omega, settle in zip(omegas, settle_times):
+    for env, omega, settle in runs:
         overrides = _overrides(omega, amplitude, settle, n_periods)
         run_env = _make_env(env, {**overrides, **extra})
         try:
@@ -300,21 +351,24 @@ def _measure_each(env: EnvSpec, policy: Policy, omegas: Sequence[float], amplitu
 MAX_BATCH_ROWS = 64
 
 
-def _measure_batch(env: Mapping[str, Any], policy: Policy, omegas: Sequence[float], amplitude: float,
-                   settle_times: Sequence[float], n_periods: int, extra: dict[str, Any], seed: int,
-                   label: str) -> list[dict[str, Any]]:
-    """The runs as rows of batches (a mapping ``env``): :func:`_analyse` of each row's episode, which
-    equals the single env's run (:func:`platoon_gym.batch_rollout.batch_rollout`)."""
-    out = []
-    for start in range(0, len(omegas), MAX_BATCH_ROWS):
-        rows = [_overrides(omega, amplitude, settle, n_periods)
-                for omega, settle in zip(omegas[start : start + MAX_BATCH_ROWS],
-                                         settle_times[start : start + MAX_BATCH_ROWS])]
-        # extra (dt) is shared by every row of a batch, so it joins the common arguments (as in {**env, **extra})
-        result = batch_rollout(policy, per_env_kwargs=rows, seeds=[seed] * len(rows), label=label,
-                               **{**env, **extra})
-        out += [_analyse(result.episode(k), omegas[start + k], row["duration"], n_periods)
-                for k, row in enumerate(rows)]
+def _measure_batch(runs: Sequence[Run], policy: Policy, amplitude: float, n_periods: int, extra: dict[str, Any],
+                   seed: int, label: str) -> list[dict[str, Any]]:
+    """The runs (mapping envs) as rows of batches, those whose envs share the settings of one batch
+    (:data:`platoon_gym.config.ROW_SHARED`) together: :func:`_analyse` of each row's episode, which equals the
+    single env's run (:func:`platoon_gym.batch_rollout.batch_rollout`)."""
+    # each row: the env's arguments with the run's (extra, the dt, as in the single env's {**env, **overrides})
+    rows = [{**env, **_overrides(omega, amplitude, settle, n_periods), **extra} for env, omega, settle in runs]
+    groups: dict[tuple, list[int]] = {}
+    for i, kwargs in enumerate(rows):
+        groups.setdefault(env_config(kwargs).shared(), []).append(i)
+    out: list[dict[str, Any]] = [{} for _ in runs]
+    for shared, members in groups.items():
+        for start in range(0, len(members), MAX_BATCH_ROWS):
+            batch = members[start : start + MAX_BATCH_ROWS]
+            result = batch_rollout(policy, per_env_kwargs=[rows[i] for i in batch], seeds=[seed] * len(batch),
+                                   label=label, **dict(zip(ROW_SHARED, shared)))
+            for k, i in enumerate(batch):
+                out[i] = _analyse(result.episode(k), runs[i][1], rows[i]["duration"], n_periods)
     return out
 
 

@@ -8,6 +8,7 @@ import dataclasses
 import itertools
 import json
 import math
+import os
 import re
 import subprocess
 import sys
@@ -411,7 +412,11 @@ def test_batched_evaluation_equals_one_env_per_case(tmp_path, monkeypatch):
     PPO("MlpPolicy", PlatoonEnv(n_trucks=3), n_steps=16, batch_size=16, seed=0, device="cpu").save(tmp_path / "central")
     suite = suites.Suite(scenarios=("thesis", "emergency_brake"), orderings=("descending", "descending_even_h0.3"),
                          limits=("tight", "weak_followers"), n_trucks=(3, 4), seeds=(0, 1),
-                         sweeps=suites.SUITES["quick"].sweeps,
+                         # two sweeps of one group (the same settings): their rows share batches where their
+                         # lengths agree; the centralised policy drives the 3-truck one only
+                         sweeps=(*suites.SUITES["quick"].sweeps,
+                                 dataclasses.replace(suites.SUITES["quick"].sweeps[0], name="three",
+                                                     env={"n_trucks": 3, "tau": [1.0, 0.6, 1.2], "h": 0.5})),
                          figure_cases=("emergency_brake/descending_even_h0.3/weak_followers/n3/s0",))
     specs = ["cacc", "acc", str(ROOT / "pretrained" / "ppo_local_heterogeneous"), str(tmp_path / "central.zip")]
     monkeypatch.setattr(ev, "MAX_BATCH_ROWS", 5)
@@ -436,8 +441,10 @@ def test_batched_evaluation_equals_one_env_per_case(tmp_path, monkeypatch):
             a, b = getattr(batched.trajectories[key], field.name), getattr(traj, field.name)
             assert _identical(a, b), (key, field.name)
     assert batched.sweeps.keys() == sequential.sweeps.keys()
+    assert list(sequential.sweeps["homogeneous"]) == names[:3]  # central cannot drive the 4-truck sweep
+    assert list(sequential.sweeps["three"]) == names
     for sweep, by_policy in sequential.sweeps.items():
-        assert list(batched.sweeps[sweep]) == list(by_policy) == names[:3]  # central cannot drive the 4-truck sweep
+        assert list(batched.sweeps[sweep]) == list(by_policy)
         for name, response in by_policy.items():
             assert json.dumps(batched.sweeps[sweep][name].to_dict()) == json.dumps(response.to_dict()), (sweep, name)
     assert batched.errors == sequential.errors and len(sequential.errors) == 1
@@ -488,3 +495,62 @@ def test_env_by_env_predict_equals_each_env_alone(tmp_path, setup):
     if setup == "centralised":
         with pytest.raises(ValueError, match="trained on 3 followers"):
             runner.predict(_observations(5, n_envs=2, steps=0)[0])
+
+
+# --- the second process (train.jobs) ---------------------------------------------------------------
+
+
+def _exit_unless_in(pid: int) -> str:
+    """A job that kills the worker it runs in (never the test's own process)."""
+    if os.getpid() != pid:
+        os._exit(3)
+    return "here"
+
+
+def test_jobs_give_the_same_results_in_the_worker_and_here():
+    from platoon_gym.train.jobs import Jobs
+
+    with Jobs() as jobs:
+        where = jobs.submit(os.getpid)
+        if jobs.parallel:  # let the worker take it (a job not yet begun when its result is asked for runs here)
+            where.future.result(timeout=120)
+        assert (where.result() != os.getpid()) == jobs.parallel
+        for wait_first in (False, True):  # taken by the worker or by this process: the same results
+            value = jobs.submit(math.comb, 40, 20)
+            failing = jobs.submit(int, "not a number")
+            unpicklable = jobs.submit(len, (lambda: 0, 1))  # a lambda cannot go to the worker: it runs here
+            local = jobs.submit(os.getpid, here=True)
+            if wait_first:
+                jobs.wait()
+            assert value.result() == math.comb(40, 20) and unpicklable.result() == 2
+            assert local.result() == os.getpid()
+            with pytest.raises(ValueError, match="invalid literal for int.*'not a number'"):
+                failing.result()
+        # a worker that dies: its job, and every later one, runs here
+        crashed = jobs.submit(_exit_unless_in, os.getpid())
+        if jobs.parallel:
+            from concurrent.futures import wait
+            from concurrent.futures.process import BrokenProcessPool
+
+            wait([crashed.future], timeout=120)
+            assert isinstance(crashed.future.exception(), BrokenProcessPool)
+        assert crashed.result() == "here" and jobs.submit(os.getpid).result() == os.getpid()
+        assert not jobs.parallel
+    with Jobs(processes=False) as jobs:
+        assert not jobs.parallel and jobs.submit(os.getpid).result() == os.getpid()
+
+
+def test_evaluation_without_the_worker_writes_the_same_files(tmp_path, monkeypatch):
+    """The quick suite with a worker (figures, animations, the baselines' sweeps there) and without one:
+    the same numbers, and the same figures and animations, byte for byte."""
+    from platoon_gym.train import jobs as jobs_module
+
+    with_worker = ev.evaluate(POLICIES, "quick", output=tmp_path / "worker")
+    monkeypatch.setattr(jobs_module, "usable_cpus", lambda: 1)
+    alone = ev.evaluate(POLICIES, "quick", output=tmp_path / "alone")
+    assert _without_run_fields(tmp_path / "worker" / "metrics.json") == _without_run_fields(
+        tmp_path / "alone" / "metrics.json")
+    assert list(with_worker.files) == list(alone.files)
+    for name, path in alone.files.items():
+        if path.suffix in (".png", ".gif"):
+            assert (tmp_path / "worker" / path.relative_to(tmp_path / "alone")).read_bytes() == path.read_bytes(), name

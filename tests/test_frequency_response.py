@@ -171,3 +171,26 @@ def test_batched_frequencies_equal_one_env_per_frequency(kwargs, policy, omegas,
         assert batched.settling[-1] > batched.settle_tolerance
     else:
         assert batched.saturation.max() > 0.1 and batched.dt == 0.05
+
+
+def test_several_platoons_in_the_same_batches_equal_each_alone():
+    """empirical_string_gains: three platoons (two of 5 trucks, which share batches, and one of 4, which gets its
+    own) give what each gives alone, sequentially; re-runs differ per platoon and frequency."""
+    from platoon_gym.env import PlatoonEnv
+    from platoon_gym.frequency_response import empirical_string_gains
+
+    envs = [{"n_trucks": 5, "tau": 1.0, "h": 0.5, **UNSATURATED},
+            {"n_trucks": 5, "tau": [0.4, 0.6, 1.2, 0.5, 0.9], "h": 0.5, "u_max": 0.6, "u_min": -0.6},
+            {"n_trucks": 4, "tau": 0.8, "h": 0.3, **UNSATURATED}]
+    policy = make_baseline("acc", dt=0.1)
+    options = dict(amplitude=0.8, settle_time=10.0, max_settle_time=40.0, label="acc")
+    together = empirical_string_gains(envs, policy, [0.3, 1.0, 2.0], **options)
+    assert len(together) == 3
+    for env, response in zip(envs, together):
+        _assert_same_response(response, empirical_string_gain(functools.partial(PlatoonEnv, **env), policy,
+                                                              [0.3, 1.0, 2.0], **options))
+    assert len({tuple(r.settle_time) for r in together}) > 1 and together[1].saturation.max() > 0
+    with pytest.raises(ValueError, match="envs must be mappings"):
+        empirical_string_gains([envs[0], functools.partial(PlatoonEnv, n_trucks=4)], policy, [1.0])
+    with pytest.raises(ValueError, match="must not set duration"):
+        empirical_string_gains([{**envs[0], "duration": 3.0}], policy, [1.0])

@@ -43,14 +43,15 @@ from platoon_gym.baselines.policy import validate_observation
 from platoon_gym.batch_rollout import batch_rollout
 from platoon_gym.config import ROW_SHARED
 from platoon_gym.env import PlatoonEnv
-from platoon_gym.frequency_response import FrequencyResponse, empirical_string_gain
+from platoon_gym.frequency_response import FrequencyResponse, empirical_string_gain, empirical_string_gains
 from platoon_gym.metrics import episode_metrics
 from platoon_gym.observation import N_FEATURES
 from platoon_gym.rollout import rollout
 from platoon_gym.train import report
+from platoon_gym.train.jobs import Job, Jobs
 from platoon_gym.train.policies import LearnedPolicy, load_policy
 from platoon_gym.train.report import json_safe
-from platoon_gym.train.suites import SUITES, Case, Suite, case_env_kwargs, get_suite, suite_cases
+from platoon_gym.train.suites import SUITES, Case, Suite, Sweep, case_env_kwargs, get_suite, suite_cases
 from platoon_gym.vector_env import env_config
 
 #: analytic baselines evaluated by default; pretrained runs found by :func:`default_policies` are added
@@ -216,6 +217,9 @@ class Evaluation:
     command: str = ""
     files: dict[str, Path] = dataclasses.field(default_factory=dict)  # what the report wrote
     errors: list[str] = dataclasses.field(default_factory=list)  # sweeps / animations a policy could not run
+    # report jobs queued during the run (train.jobs): ("timeseries", policy, case id) -> figure job,
+    # "animations" -> {policy: animation job}; write_report waits for them
+    pending: dict[Any, Any] = dataclasses.field(default_factory=dict)
 
 
 def case_record(case: Case, name: str, traj: Any) -> dict[str, Any]:
@@ -291,19 +295,28 @@ def evaluate(
 ) -> Evaluation:
     """Run the suite for every policy, write results.jsonl as it goes and the report at the end
     (also after Ctrl-C, flagged partial). ``on_episode(record)`` is called after each episode.
-    ``batched``: the cases and sweeps as batches (the default), or one env per case and per
-    frequency, as before batching (the same numbers, slower)."""
+    ``batched``: the cases and sweeps as batches, with the figures, the animations and the analytic
+    baselines' sweeps in a second process meanwhile (:mod:`train.jobs`; the default), or one env per
+    case and per frequency, one thing after another, as before batching (the same numbers, slower)."""
+    suite_obj = get_suite(suite, seeds, n_trucks)
+    # the worker starts before any policy loads: it can then be forked (no torch in this process yet)
+    with Jobs(processes=batched) as jobs:
+        return _evaluate(policies, suite, suite_obj, n_trucks, Path(output), gifs, progress, on_episode, command,
+                         batched, jobs)
+
+
+def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Suite, n_trucks: Sequence[int] | None,
+              out: Path, gifs: bool, progress: bool, on_episode: Callable[[dict[str, Any]], None] | None,
+              command: str, batched: bool, jobs: Jobs) -> Evaluation:
     from tqdm import tqdm
 
     suite_name = suite if isinstance(suite, str) else "custom"
-    suite_obj = get_suite(suite, seeds, n_trucks)
     specs = list(policies) if policies is not None else default_policies()
     loaded = load_policies(specs, suite_obj.dt)
     if n_trucks is None:  # evaluate learned policies on their trained length too
         trained = {int(n) for p in loaded.values() if (n := (getattr(p, "config", None) or {}).get("n_trucks"))}
         if trained - set(suite_obj.n_trucks):
             suite_obj = dataclasses.replace(suite_obj, n_trucks=tuple(sorted(set(suite_obj.n_trucks) | trained)))
-    out = Path(output)
     cases = suite_cases(suite_obj)
     plan = case_batches(cases, suite_obj.dt) if batched else None  # a bad case raises before anything is written
     out.mkdir(parents=True, exist_ok=True)
@@ -311,14 +324,45 @@ def evaluate(
     result = Evaluation(suite_name, suite_obj, loaded, specs, [], {}, {}, len(cases), command=command)
     # suite order of the records (case-major, then policy), whatever order the batches finish in
     position = {(name, case.id): i * len(loaded) + k for i, case in enumerate(cases) for k, name in enumerate(loaded)}
+    runners = {name: batch_runner(policy) for name, policy in loaded.items()}
+    sweeps: dict[tuple[str, str], tuple[Job, int]] = {}  # (sweep, policy) -> (job of its group, index in it)
+    if batched:
+        # what needs no episode is queued first, so that the worker makes it while the episodes run: the
+        # animations (written by the report unless the run is cut short) and the analytic baselines' sweeps
+        # (a learned policy's run here, where its model is, once the episodes are done)
+        if gifs and suite_obj.gif_case:
+            result.pending["animations"] = report.submit_animations(jobs, suite_obj, loaded)
+        for group in sweep_groups(suite_obj.sweeps):
+            first = group[0]
+            for name, policy in loaded.items():
+                job = jobs.submit(_sweep_group, [dict(sweep.env) for sweep in group], runners[name], first.omegas,
+                                  amplitude=first.amplitude, dt=suite_obj.dt, settle_time=first.settle_time,
+                                  n_periods=first.n_periods, max_settle_time=first.max_settle_time, label=name,
+                                  here=isinstance(policy, LearnedPolicy))
+                sweeps.update({(sweep.name, name): (job, k) for k, sweep in enumerate(group)})
     n_sweep_runs = sum(len(s.omegas) for s in suite_obj.sweeps) * len(loaded)
     start = time.perf_counter()
     bar = tqdm(total=len(cases) * len(loaded) + n_sweep_runs, disable=not progress, unit="run", dynamic_ncols=True)
+
+    def collect(sweep: Sweep, name: str, job: Job, index: int | None = None) -> None:
+        """The sweep's response from its job (``index``: its place in the group's list) or its error."""
+        try:
+            response = job.result() if index is None else job.result()[index]
+            if isinstance(response, Exception):
+                raise response
+            result.sweeps.setdefault(sweep.name, {})[name] = response
+        except Exception as exc:
+            result.errors.append(f"{name}, sweep {sweep.name}: {type(exc).__name__}: {exc}")
+        bar.update(len(sweep.omegas))
+
     try:
         with open(out / "results.jsonl", "w") as log:
             def done(record: dict[str, Any], traj: Any, case: Case) -> None:
                 if traj is not None and case.id in keep:
                     result.trajectories[(record["policy"], case.id)] = traj
+                    if case.id in suite_obj.figure_cases:  # drawn by the worker while the episodes go on
+                        result.pending[("timeseries", record["policy"], case.id)] = report.submit_time_series(
+                            jobs, out, record["policy"], case.id, traj)
                 result.records.append(record)
                 log.write(json.dumps(json_safe(record)) + "\n")
                 bar.update()
@@ -326,7 +370,6 @@ def evaluate(
                     on_episode(record)
 
             if plan is not None:
-                runners = {name: batch_runner(policy) for name, policy in loaded.items()}
                 # batch-major, then policy: an interrupted run has every policy on the same first cases
                 for shared, rows in plan:
                     batch = [cases[i] for i in rows]
@@ -335,6 +378,12 @@ def evaluate(
                         for case, (record, traj) in zip(batch, _run_batch(runner, name, batch, shared, suite_obj.dt)):
                             done(record, traj, case)
                         log.flush()
+                bar.set_description("sweeps")
+                # the learned policies' here, and any the worker has not begun
+                jobs.wait(list(dict.fromkeys(job for job, _ in sweeps.values())))
+                for sweep in suite_obj.sweeps:
+                    for name in loaded:
+                        collect(sweep, name, *sweeps[(sweep.name, name)])
             else:
                 for case in cases:
                     env = PlatoonEnv(**case_env_kwargs(case, suite_obj.dt))
@@ -348,33 +397,60 @@ def evaluate(
                             record, traj = error_record(case, name, exc), None
                         done(record, traj, case)
                         log.flush()
-            for sweep in suite_obj.sweeps:
-                for name, policy in loaded.items():
-                    bar.set_description(f"{name} sweep {sweep.name}")
-                    # a mapping runs the frequencies as batches, a callable one env per frequency
-                    env = dict(sweep.env) if batched else functools.partial(PlatoonEnv, **sweep.env)
-                    try:
-                        result.sweeps.setdefault(sweep.name, {})[name] = empirical_string_gain(
-                            env, batch_runner(policy) if batched else policy, sweep.omegas,
+                for sweep in suite_obj.sweeps:
+                    for name, policy in loaded.items():
+                        bar.set_description(f"{name} sweep {sweep.name}")
+                        # a callable env: one env per frequency and settle time
+                        collect(sweep, name, jobs.submit(
+                            empirical_string_gain, functools.partial(PlatoonEnv, **sweep.env), policy, sweep.omegas,
                             amplitude=sweep.amplitude, dt=suite_obj.dt, settle_time=sweep.settle_time,
-                            n_periods=sweep.n_periods, max_settle_time=sweep.max_settle_time, label=name)
-                    except KeyboardInterrupt:
-                        raise
-                    except Exception as exc:
-                        result.errors.append(f"{name}, sweep {sweep.name}: {type(exc).__name__}: {exc}")
-                    bar.update(len(sweep.omegas))
+                            n_periods=sweep.n_periods, max_settle_time=sweep.max_settle_time, label=name, here=True))
     except KeyboardInterrupt:
         result.partial = True
         print("\ninterrupted: writing the report of what is done so far", file=sys.stderr)
+        # what is done is kept: the sweeps the worker finished (in suite order), none that would still run
+        finished = {key for key, (job, _) in sweeps.items()
+                    if job.done or (job.future is not None and job.future.done())}
+        result.sweeps, result.errors = {}, []
+        for sweep in suite_obj.sweeps:
+            for name in loaded:
+                if (sweep.name, name) in finished:
+                    collect(sweep, name, *sweeps[(sweep.name, name)])
     finally:
         bar.close()
         _in_suite_order(result, position, out / "results.jsonl")
     result.wall_time = time.perf_counter() - start
     if progress:
         print("writing the report (tables, figures, animations) ...", file=sys.stderr)
-    result.files = report.write_report(result, out, gifs=gifs and not result.partial)
+    result.files = report.write_report(result, out, gifs=gifs and not result.partial, jobs=jobs)
     result.files["results.jsonl"] = out / "results.jsonl"
     return result
+
+
+def sweep_groups(sweeps: Sequence[Sweep]) -> list[list[Sweep]]:
+    """The suite's sweeps grouped by their settings (frequencies, amplitude, settle times, periods), in suite
+    order: a policy's sweeps of one group run in the same batches (:func:`empirical_string_gains`)."""
+    groups: dict[tuple, list[Sweep]] = {}
+    for sweep in sweeps:
+        key = (tuple(sweep.omegas), sweep.amplitude, sweep.settle_time, sweep.n_periods, sweep.max_settle_time)
+        groups.setdefault(key, []).append(sweep)
+    return list(groups.values())
+
+
+def _sweep_group(envs: list[dict[str, Any]], policy: Any, omegas: Sequence[float],
+                 **options: Any) -> list[FrequencyResponse | Exception]:
+    """The responses of one policy on the platoons of a sweep group, in the same batches; if that fails (a policy
+    that cannot drive one of them), each platoon alone, so that only the failing ones give their error."""
+    try:
+        return empirical_string_gains(envs, policy, omegas, **options)
+    except Exception:
+        out: list[FrequencyResponse | Exception] = []
+        for env in envs:
+            try:
+                out.append(empirical_string_gain(env, policy, omegas, **options))
+            except Exception as exc:
+                out.append(exc)
+        return out
 
 
 def _in_suite_order(result: Evaluation, position: dict[tuple[str, str], int], path: Path) -> None:

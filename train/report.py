@@ -12,10 +12,11 @@ of those per-episode numbers, named in each table's header.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +26,8 @@ from platoon_gym.env import PlatoonEnv
 from platoon_gym.plotting import DPI, plot_metric_comparison, plot_string_gain, plot_time_series
 from platoon_gym.rollout import rollout
 from platoon_gym.tables import SUMMARY_COLUMNS, markdown_table
+from platoon_gym.train.jobs import Job, Jobs
+from platoon_gym.train.policies import LearnedPolicy
 from platoon_gym.train.safety import (SAFETY_COLUMNS, aggregate, findings, finished, group_tables, nanmean,
                                       safety_matrix, safety_rows)
 from platoon_gym.train.suites import LIMITS, ORDERINGS, SCENARIOS, TAU_RANGE, Case, case_env_kwargs, group_cases
@@ -66,19 +69,31 @@ def analytic_gains(policy: Any, tau: np.ndarray, h: np.ndarray, omegas: np.ndarr
     return method(omegas, tau, h) if method is not None else None
 
 
-def _string_gain_figure(path: Path, sweep: str, quantity: str, responses: dict, policies: dict) -> None:
+def _analytic_curves(responses: dict, policies: dict, quantity: str, fine: np.ndarray) -> dict[str, np.ndarray]:
+    """name + " analytic" -> the closed-form gain of every policy that has one, on the frequencies ``fine``."""
+    return {f"{name} analytic": g[quantity] for name, response in responses.items()
+            if (g := analytic_gains(policies[name], response.tau, response.h, fine))}
+
+
+def _fine_omegas(responses: dict) -> np.ndarray:
     first = next(iter(responses.values()))
     lo, hi = float(np.min(first.omegas)), float(np.max(first.omegas))
-    fine = np.geomspace(lo / 1.5, hi * 1.5, 200)
-    colours = {name: f"C{k % 10}" for k, name in enumerate(policies)}
-    curves = {f"{name} analytic": g[quantity] for name, response in responses.items()
-              if (g := analytic_gains(policies[name], response.tau, response.h, fine))}
+    return np.geomspace(lo / 1.5, hi * 1.5, 200)
+
+
+def _string_gain_figure(path: Path, sweep: str, quantity: str, responses: dict, names: Sequence[str],
+                        curves: dict[str, np.ndarray]) -> None:
+    """The string-gain figure of one sweep and quantity: ``curves`` (:func:`_analytic_curves`) and the measured
+    worst pair of every response; ``names``: every policy, in the order that picks its colour and dashes."""
+    first = next(iter(responses.values()))
+    fine = _fine_omegas(responses)
+    colours = {name: f"C{k % 10}" for k, name in enumerate(names)}
     q = quantity.upper()
     title = (f"{sweep}: |{q}_i/{q}_(i-1)|, worst pair i>=3\ntau = "
              f"{', '.join(f'{t:g}' for t in first.tau)} s; measured at dt = {first.dt:g} s (hollow: not settled)")
     figure = plot_string_gain(fine, curves or {"(no linear baseline)": np.full(fine.shape, np.nan)}, title=title)
     ax = figure.axes[0]
-    dashes = {name: style for name, style in zip(policies, ["-", "--", "-.", (0, (5, 1, 1, 1, 1, 1))] * 4)}
+    dashes = {name: style for name, style in zip(names, ["-", "--", "-.", (0, (5, 1, 1, 1, 1, 1))] * 4)}
     for line in ax.get_lines():
         name = str(line.get_label()).removesuffix(" analytic")
         if name in colours:
@@ -96,12 +111,14 @@ def _string_gain_figure(path: Path, sweep: str, quantity: str, responses: dict, 
     figure.savefig(path, dpi=DPI, format="png")
 
 
-def _comparison(path: Path, rows: list[dict], policies: Sequence[str], axis: str, levels: Sequence[str],
-                value: Any, ylabel: str, title: str) -> None:
-    table = {p: {"v": [value([r for r in rows if r["policy"] == p and r[axis] == lv]) for lv in levels]}
-             for p in policies if any(r["policy"] == p for r in rows)}
-    if not table:
-        return
+def _comparison_table(rows: list[dict], policies: Sequence[str], axis: str, levels: Sequence[str],
+                      value: Callable[[list[dict]], float]) -> dict[str, dict[str, list[float]]]:
+    """policy -> {"v": value of its rows at each level of ``axis``}, for the policies that have rows."""
+    return {p: {"v": [value([r for r in rows if r["policy"] == p and r[axis] == lv]) for lv in levels]}
+            for p in policies if any(r["policy"] == p for r in rows)}
+
+
+def _comparison_figure(path: Path, table: dict, axis: str, levels: Sequence[str], ylabel: str, title: str) -> None:
     figure = plot_metric_comparison(table, "v", title=title)
     ax = figure.axes[0]
     ax.set_xticks(np.arange(len(levels)), list(levels))
@@ -110,12 +127,42 @@ def _comparison(path: Path, rows: list[dict], policies: Sequence[str], axis: str
     figure.savefig(path, dpi=DPI, format="png")
 
 
-def _gif(path: Path, case: Any, policy: Any, name: str, dt: float, every: int = 3, seconds: float = 10.0,
-         scale: float = 0.7) -> None:
-    """A short animation of one episode: every ``every``-th step of the first ``seconds`` of simulated
-    time, shrunk by ``scale`` to 32 colours, played at 10 fps (``every`` dt = 0.3 s per frame: 3x real time)."""
-    from PIL import Image
+def _time_series_figure(path: Path, traj: Any, title: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)  # a job may run before write_report makes the folder
+    plot_time_series(traj, path, title=title)
 
+
+def time_series_file(name: str, case_id: str) -> str:
+    """The file name (in figures/) of the time-series figure of ``name`` on ``case_id``."""
+    return f"timeseries_{name}_{case_id.replace('/', '_')}.png"
+
+
+def submit_time_series(jobs: Jobs, out: Path | str, name: str, case_id: str, traj: Any) -> Job:
+    """Queue the time-series figure of one kept episode (evaluate does as each arrives; write_report waits)."""
+    return jobs.submit(_time_series_figure, Path(out) / "figures" / time_series_file(name, case_id), traj,
+                       f"{name}: {case_id}")
+
+
+def _case_of(case_id: str) -> Case:
+    s, o, lv, n, seed = case_id.split("/")
+    return Case(s, o, lv, int(n[1:]), int(seed[1:]))
+
+
+def submit_animations(jobs: Jobs, suite: Any, policies: dict[str, Any]) -> dict[str, Job]:
+    """Queue the animation of ``suite.gif_case`` for every policy (evaluate does so before the episodes, so that
+    the worker makes them meanwhile); a learned policy's runs here, where its model is."""
+    case = _case_of(suite.gif_case)
+    return {name: jobs.submit(gif_bytes, case, policy, name, suite.dt, here=isinstance(policy, LearnedPolicy))
+            for name, policy in policies.items()}
+
+
+def gif_bytes(case: Any, policy: Any, name: str, dt: float, every: int = 3, seconds: float = 10.0,
+              scale: float = 0.7) -> bytes:
+    """A short animation of one episode, as GIF file bytes: every ``every``-th step of the first ``seconds`` of
+    simulated time, shrunk by ``scale`` to 32 colours, played at 10 fps (``every`` dt = 0.3 s per frame: 3x real
+    time). Frames are quantised by Pillow's fast octree, 0.8 ms a frame where median cut takes 6 ms; the episode
+    stops after its last frame (the rest of it is never drawn)."""
+    from PIL import Image
 
     class Frames(gym.Wrapper):
         def __init__(self, env: gym.Env) -> None:
@@ -136,11 +183,16 @@ def _gif(path: Path, case: Any, policy: Any, name: str, dt: float, every: int = 
             return out
 
     env = Frames(PlatoonEnv(**case_env_kwargs(case, dt), render_mode="rgb_array"))
-    rollout(env, policy, seed=case.seed, label=name)
+    # one step past the last frame time: a later step draws nothing (k dt > seconds)
+    rollout(env, policy, seed=case.seed, label=name, max_steps=int(math.floor(seconds / dt)) + 1)
     size = (int(env.frames[0].shape[1] * scale), int(env.frames[0].shape[0] * scale))
-    images = [Image.fromarray(f).resize(size, Image.LANCZOS).quantize(colors=32) for f in env.frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=100, loop=0, optimize=True)
+    images = [Image.fromarray(f).resize(size, Image.LANCZOS).quantize(colors=32, method=Image.Quantize.FASTOCTREE)
+              for f in env.frames]
     env.close()
+    buffer = io.BytesIO()
+    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:], duration=100, loop=0,
+                   optimize=True)
+    return buffer.getvalue()
 
 
 def _write_tables(evaluation: Any, out: Path) -> None:
@@ -196,46 +248,63 @@ def _group_section(ev: Any) -> list[str]:
     return ["## Case groups", "", GROUP_TEXT, "", "### Safety", "", safety, "", "### Cost", "", cost, ""]
 
 
-def _figures(ev: Any, out: Path, rows: list[dict]) -> list[tuple[str, str]]:
-    suite, names, figures = ev.suite, list(ev.policies), []
+def _peak_error(rows: list[dict]) -> float:
+    return max((r["spacing_error_peak_max"] for r in rows), default=np.nan)
+
+
+def _collision_share(rows: list[dict]) -> float:
+    return sum(r["collisions"] for r in rows) / max(1, sum(r["episodes"] for r in rows))
+
+
+def _input_growth(rows: list[dict]) -> float:
+    return nanmean([r["head_to_tail_u_peak"] for r in rows])
+
+
+def _figures(ev: Any, out: Path, rows: list[dict], jobs: Jobs) -> tuple[list[tuple[str, str]], list[Job]]:
+    """(title, file) of every figure, in report order, and the jobs that draw them."""
+    suite, names, figures, queued = ev.suite, list(ev.policies), [], []
     for (name, case_id), traj in ev.trajectories.items():
         if case_id in suite.figure_cases:
-            file = f"timeseries_{name}_{case_id.replace('/', '_')}.png"
-            plot_time_series(traj, out / "figures" / file, title=f"{name}: {case_id}")
+            file = time_series_file(name, case_id)
+            queued.append(ev.pending.get(("timeseries", name, case_id)) or submit_time_series(jobs, out, name,
+                                                                                                 case_id, traj))
             figures.append((f"{name} on {case_id}", file))
     for file, axis, levels, fn, ylabel, title in (
-        ("comparison_peak_error.png", "limits", suite.limits,
-         lambda g: max((r["spacing_error_peak_max"] for r in g), default=np.nan), "peak |e| [m] (max over cases)",
+        ("comparison_peak_error.png", "limits", suite.limits, _peak_error, "peak |e| [m] (max over cases)",
          "worst spacing error per input limit"),
-        ("comparison_collisions.png", "ordering", suite.orderings,
-         lambda g: sum(r["collisions"] for r in g) / max(1, sum(r["episodes"] for r in g)), "share of episodes",
+        ("comparison_collisions.png", "ordering", suite.orderings, _collision_share, "share of episodes",
          "collisions per tau ordering"),
-        ("comparison_input_growth.png", "ordering", suite.orderings,
-         lambda g: nanmean([r["head_to_tail_u_peak"] for r in g]), "mean head-to-tail peak-u ratio",
+        ("comparison_input_growth.png", "ordering", suite.orderings, _input_growth, "mean head-to-tail peak-u ratio",
          "input growth along the string per ordering (> 1: grows)"),
     ):
-        _comparison(out / "figures" / file, rows, names, axis, levels, fn, ylabel, title)
-        if (out / "figures" / file).exists():
+        table = _comparison_table(rows, names, axis, levels, fn)
+        if table:
+            queued.append(jobs.submit(_comparison_figure, out / "figures" / file, table, axis, levels, ylabel, title))
             figures.append((title, file))
     for sweep, responses in ev.sweeps.items():
+        fine = _fine_omegas(responses)
         for quantity in ("a", "u"):
             file = f"string_gain_{quantity}_{sweep}.png"
-            _string_gain_figure(out / "figures" / file, sweep, quantity, responses, ev.policies)
+            queued.append(jobs.submit(_string_gain_figure, out / "figures" / file, sweep, quantity, responses, names,
+                                      _analytic_curves(responses, ev.policies, quantity, fine)))
             figures.append((f"string gain of {quantity}, {sweep} platoon", file))
-    return figures
+    return figures, queued
 
 
-def _animations(ev: Any, out: Path) -> list[tuple[str, str]]:
-    s, o, lv, n, seed = ev.suite.gif_case.split("/")
-    case, animations = Case(s, o, lv, int(n[1:]), int(seed[1:])), []
+def _animations(ev: Any, out: Path, jobs: Jobs) -> list[tuple[str, str]]:
+    animations = []
     (out / "gifs").mkdir(exist_ok=True)
     try:
-        for name, policy in ev.policies.items():
+        queued = ev.pending.get("animations") or submit_animations(jobs, ev.suite, ev.policies)
+        jobs.wait(list(queued.values()))
+        for name, job in queued.items():
             try:
-                _gif(out / "gifs" / f"{name}.gif", case, policy, name, ev.suite.dt)
-                animations.append((name, f"{name}.gif"))
+                data = job.result()
             except Exception as exc:  # a policy that cannot drive the animated case
                 ev.errors.append(f"{name}, animation: {type(exc).__name__}: {exc}")
+                continue
+            (out / "gifs" / f"{name}.gif").write_bytes(data)
+            animations.append((name, f"{name}.gif"))
     except KeyboardInterrupt:  # still write report.md
         ev.errors.append("animations: interrupted")
     return animations
@@ -290,16 +359,23 @@ def _sweep_section(ev: Any) -> list[str]:
     return lines
 
 
-def write_report(evaluation: Any, out: Path | str, gifs: bool = True) -> dict[str, Path]:
-    """Write every file of the report into ``out``; returns name -> path."""
+def write_report(evaluation: Any, out: Path | str, gifs: bool = True, jobs: Jobs | None = None) -> dict[str, Path]:
+    """Write every file of the report into ``out``; returns name -> path. ``jobs``: where the figures and
+    animations are drawn (:class:`train.jobs.Jobs`; None: here, one after another)."""
+    if jobs is None:
+        with Jobs(processes=False) as here:
+            return write_report(evaluation, out, gifs, here)
     out = Path(out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     ev, suite = evaluation, evaluation.suite
     names = list(ev.policies)
-    _write_tables(ev, out)
     rows = safety_rows(ev.records, names, suite.orderings, suite.limits)
-    figures = _figures(ev, out, rows)
-    animations = _animations(ev, out) if gifs and suite.gif_case and not ev.partial else []
+    figures, drawing = _figures(ev, out, rows, jobs)  # queued first: the worker draws while the tables are written
+    _write_tables(ev, out)
+    animations = _animations(ev, out, jobs) if gifs and suite.gif_case and not ev.partial else []
+    jobs.wait(drawing)
+    for job in drawing:
+        job.result()  # a figure that failed fails the report, as when drawn here
     written = {name: out / name for name in ("report.md", "metrics.csv", "metrics.json")}
     written.update({file: out / "figures" / file for _, file in figures})
     written.update({file: out / "gifs" / file for _, file in animations})
