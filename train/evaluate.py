@@ -447,6 +447,7 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
             result.errors.append(f"{name}, sweep {sweep.name}: {type(exc).__name__}: {exc}")
         bar.update(len(sweep.omegas))
 
+    lines: dict[tuple[str, str], str] = {}  # (policy, case) -> its line of results.jsonl, for the rewrite in order
     try:
         with open(out / "results.jsonl", "w") as log:
             def done(record: dict[str, Any], traj: Any, case: Case) -> None:
@@ -456,7 +457,8 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                         result.pending[("timeseries", record["policy"], case.id)] = report.submit_time_series(
                             jobs, out, record["policy"], case.id, traj)
                 result.records.append(record)
-                log.write(json.dumps(json_safe(record)) + "\n")
+                lines[(record["policy"], record["case"])] = line = json.dumps(json_safe(record)) + "\n"
+                log.write(line)
                 bar.update()
                 if on_episode is not None:
                     on_episode(record)
@@ -510,7 +512,7 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                     collect(sweep, name, *sweeps[(sweep.name, name)])
     finally:
         bar.close()
-        _in_suite_order(result, position, out / "results.jsonl")
+        _in_suite_order(result, position, lines, out / "results.jsonl")
     result.wall_time = time.perf_counter() - start
     if progress:
         print("writing the report (tables, figures, animations) ...", file=sys.stderr)
@@ -545,7 +547,8 @@ def _sweep_group(envs: list[dict[str, Any]], policy: Any, omegas: Sequence[float
         return out
 
 
-def _in_suite_order(result: Evaluation, position: dict[tuple[str, str], int], path: Path) -> None:
+def _in_suite_order(result: Evaluation, position: dict[tuple[str, str], int], lines: dict[tuple[str, str], str],
+                    path: Path) -> None:
     """Records, kept trajectories and results.jsonl in suite order (case-major, then policy: the order of
     one env per case), whatever order the batches finished in; results.jsonl is replaced whole, so an
     interrupt while it is written leaves the file as it was."""
@@ -553,7 +556,7 @@ def _in_suite_order(result: Evaluation, position: dict[tuple[str, str], int], pa
     result.trajectories = dict(sorted(result.trajectories.items(), key=lambda item: position[item[0]]))
     partial = path.with_name(path.name + ".partial")
     with open(partial, "w") as f:
-        f.writelines(json.dumps(json_safe(record)) + "\n" for record in result.records)
+        f.writelines(lines[(record["policy"], record["case"])] for record in result.records)
     os.replace(partial, path)
 
 

@@ -127,9 +127,20 @@ def _comparison_figure(path: Path, table: dict, axis: str, levels: Sequence[str]
     figure.savefig(path, dpi=DPI, format="png")
 
 
+#: the four panels of a time-series figure [left, bottom, width, height] (figure fractions): where the
+#: constrained layout puts them for the report's cases (left edge 0.052-0.063 with the widest tick labels seen),
+#: fixed, because laying them out again for every figure costs a fifth of drawing it (12 figures a report)
+TIME_SERIES_PANELS = ((0.066, 0.52, 0.43, 0.435), (0.566, 0.52, 0.43, 0.435),
+                      (0.066, 0.064, 0.43, 0.435), (0.566, 0.064, 0.43, 0.435))
+
+
 def _time_series_figure(path: Path, traj: Any, title: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)  # a job may run before write_report makes the folder
-    plot_time_series(traj, path, title=title)
+    figure = plot_time_series(traj, title=title)
+    figure.set_layout_engine("none")
+    for ax, panel in zip(figure.axes, TIME_SERIES_PANELS):
+        ax.set_position(panel)
+    figure.savefig(path, dpi=DPI, format="png")
 
 
 def time_series_file(name: str, case_id: str) -> str:
