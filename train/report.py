@@ -43,6 +43,11 @@ EPISODE_COLUMNS: tuple[tuple[str, str], ...] = (
 )
 
 
+#: zlib level 1 for the figures' PNGs: the same pixels, written in two thirds of the time of the default level 6
+#: (30 instead of 43 ms a figure) for files ~15 % larger
+PNG_OPTIONS = {"compress_level": 1}
+
+
 def json_safe(value: Any) -> Any:
     """``value`` with NaN as None (null) and infinities as "inf" / "-inf", for strict JSON."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -108,7 +113,7 @@ def _string_gain_figure(path: Path, sweep: str, quantity: str, responses: dict, 
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_title(title, fontsize="small")
     ax.legend(loc="best", fontsize="small")
-    figure.savefig(path, dpi=DPI, format="png")
+    figure.savefig(path, dpi=DPI, format="png", pil_kwargs=PNG_OPTIONS)
 
 
 def _comparison_table(rows: list[dict], policies: Sequence[str], axis: str, levels: Sequence[str],
@@ -124,7 +129,7 @@ def _comparison_figure(path: Path, table: dict, axis: str, levels: Sequence[str]
     ax.set_xticks(np.arange(len(levels)), list(levels))
     ax.set_xlabel(axis)
     ax.set_ylabel(ylabel)
-    figure.savefig(path, dpi=DPI, format="png")
+    figure.savefig(path, dpi=DPI, format="png", pil_kwargs=PNG_OPTIONS)
 
 
 #: the four panels of a time-series figure [left, bottom, width, height] (figure fractions): where the
@@ -140,7 +145,7 @@ def _time_series_figure(path: Path, traj: Any, title: str) -> None:
     figure.set_layout_engine("none")
     for ax, panel in zip(figure.axes, TIME_SERIES_PANELS):
         ax.set_position(panel)
-    figure.savefig(path, dpi=DPI, format="png")
+    figure.savefig(path, dpi=DPI, format="png", pil_kwargs=PNG_OPTIONS)
 
 
 def time_series_file(name: str, case_id: str) -> str:
