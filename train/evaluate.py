@@ -404,6 +404,8 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
 
     suite_name = suite if isinstance(suite, str) else "custom"
     specs = list(policies) if policies is not None else default_policies()
+    # the baselines' animations and sweeps go to the worker before a learned policy loads (seconds of torch)
+    early = _queue_baselines_early(jobs, specs, suite_obj, gifs) if batched else {}
     loaded = load_policies(specs, suite_obj.dt)
     if n_trucks is None:  # evaluate learned policies on their trained length too
         trained = {int(n) for p in loaded.values() if (n := (getattr(p, "config", None) or {}).get("n_trucks"))}
@@ -419,19 +421,22 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
     runners = {name: batch_runner(policy) for name, policy in loaded.items()}
     sweeps: dict[tuple[str, str], tuple[Job, int]] = {}  # (sweep, policy) -> (job of its group, index in it)
     if batched:
-        # what needs no episode is queued first, so that the worker makes it while the episodes run: the
+        # what needs no episode is queued before the episodes, so that the worker makes it meanwhile: the
         # animations (written by the report unless the run is cut short) and the analytic baselines' sweeps
-        # (a learned policy's run here, where its model is, once the episodes are done)
-        if gifs and suite_obj.gif_case:
-            result.pending["animations"] = report.submit_animations(jobs, suite_obj, loaded)
-        for group in sweep_groups(suite_obj.sweeps):
-            first = group[0]
-            for name, policy in loaded.items():
-                job = jobs.submit(_sweep_group, [dict(sweep.env) for sweep in group], runners[name], first.omegas,
-                                  amplitude=first.amplitude, dt=suite_obj.dt, settle_time=first.settle_time,
-                                  n_periods=first.n_periods, max_settle_time=first.max_settle_time, label=name,
-                                  here=isinstance(policy, LearnedPolicy))
+        # (a learned policy's run here, where its model is, once the episodes are done); a baseline's were
+        # queued before the learned policies loaded, unless its name turned out another (then again here)
+        animations = {}
+        for i, (name, policy) in enumerate(loaded.items()):
+            queued = early.get(i)
+            if queued is None or queued["name"] != name:
+                queued = _queue_policy(jobs, name, runners[name], suite_obj, gifs,
+                                       here=isinstance(policy, LearnedPolicy))
+            if "animation" in queued:
+                animations[name] = queued["animation"]
+            for group, job in zip(sweep_groups(suite_obj.sweeps), queued["sweeps"]):
                 sweeps.update({(sweep.name, name): (job, k) for k, sweep in enumerate(group)})
+        if animations:
+            result.pending["animations"] = animations
     n_sweep_runs = sum(len(s.omegas) for s in suite_obj.sweeps) * len(loaded)
     start = time.perf_counter()
     bar = tqdm(total=len(cases) * len(loaded) + n_sweep_runs, disable=not progress, unit="run", dynamic_ncols=True)
@@ -519,6 +524,44 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
     result.files = report.write_report(result, out, gifs=gifs and not result.partial, jobs=jobs)
     result.files["results.jsonl"] = out / "results.jsonl"
     return result
+
+
+def _queue_policy(jobs: Jobs, name: str, runner: Any, suite: Suite, gifs: bool, here: bool) -> dict[str, Any]:
+    """Queue one policy's animation (if the suite has one and gifs are wanted) and its sweeps, one job per
+    sweep group: {"name": name, "animation": job, "sweeps": [job per group]}."""
+    queued: dict[str, Any] = {"name": name, "sweeps": []}
+    if gifs and suite.gif_case:
+        queued["animation"] = report.submit_animations(jobs, suite, {name: runner}, here=here)[name]
+    for group in sweep_groups(suite.sweeps):
+        first = group[0]
+        queued["sweeps"].append(jobs.submit(
+            _sweep_group, [dict(sweep.env) for sweep in group], runner, first.omegas, amplitude=first.amplitude,
+            dt=suite.dt, settle_time=first.settle_time, n_periods=first.n_periods,
+            max_settle_time=first.max_settle_time, label=name, here=here))
+    return queued
+
+
+def _queue_baselines_early(jobs: Jobs, specs: Sequence[str], suite: Suite, gifs: bool) -> dict[int, dict[str, Any]]:
+    """Spec index -> what :func:`_queue_policy` queued, for every spec that is an analytic baseline (they load
+    at once), named as load_policies will name them unless a learned policy before them takes the name (the
+    caller compares). A spec that does not load here is left to load_policies, which names it in its error."""
+    from platoon_gym.baselines import parse_baseline_spec
+
+    queued, names = {}, set()
+    for i, spec in enumerate(specs):
+        try:
+            if Path(str(spec)).exists() or parse_baseline_spec(spec) is None:
+                continue
+            policy = load_policy(spec, dt=suite.dt)
+        except Exception:
+            continue
+        name = base = str(policy.name)
+        k = 2
+        while name in names:
+            name, k = f"{base}#{k}", k + 1
+        names.add(name)
+        queued[i] = _queue_policy(jobs, name, policy, suite, gifs, here=False)
+    return queued
 
 
 def sweep_groups(sweeps: Sequence[Sweep]) -> list[list[Sweep]]:

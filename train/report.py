@@ -164,11 +164,13 @@ def _case_of(case_id: str) -> Case:
     return Case(s, o, lv, int(n[1:]), int(seed[1:]))
 
 
-def submit_animations(jobs: Jobs, suite: Any, policies: dict[str, Any]) -> dict[str, Job]:
+def submit_animations(jobs: Jobs, suite: Any, policies: dict[str, Any], here: bool | None = None) -> dict[str, Job]:
     """Queue the animation of ``suite.gif_case`` for every policy (evaluate does so before the episodes, so that
-    the worker makes them meanwhile); a learned policy's runs here, where its model is."""
+    the worker makes them meanwhile); ``here`` (None: for a learned policy) runs it in this process, where the
+    policy's model is."""
     case = _case_of(suite.gif_case)
-    return {name: jobs.submit(gif_bytes, case, policy, name, suite.dt, here=isinstance(policy, LearnedPolicy))
+    return {name: jobs.submit(gif_bytes, case, policy, name, suite.dt,
+                              here=isinstance(policy, LearnedPolicy) if here is None else here)
             for name, policy in policies.items()}
 
 
