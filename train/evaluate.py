@@ -289,6 +289,14 @@ def _run_batch(policy: Any, name: str, cases: Sequence[Case], shared: dict,
         yield record, traj
 
 
+def _batch_job(policy: Any, name: str, cases: Sequence[Case], shared: dict, dt: float,
+               keep: set[str]) -> list[tuple[dict[str, Any], Any]]:
+    """:func:`_run_batch` as a job (train.jobs): (record, trajectory) of every case, the trajectory only for a
+    case in ``keep`` (the others need not travel back from the worker)."""
+    return [(record, traj if case.id in keep else None)
+            for case, (record, traj) in zip(cases, _run_batch(policy, name, cases, shared, dt))]
+
+
 def batch_episode_metrics(result: BatchRollout) -> list[dict[str, Any] | None]:
     """:func:`platoon_gym.metrics.episode_metrics` of every episode of a batch, the same numbers computed
     with the batched metric functions on the rows that ran the same number of steps at once (one call per
@@ -469,14 +477,21 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                     on_episode(record)
 
             if plan is not None:
-                # batch-major, then policy: an interrupted run has every policy on the same first cases
+                # batch-major, then policy (an interrupted run has every policy on the same first cases): the
+                # analytic baselines' batches go to the worker, a learned policy's run here, where its model is
+                batches = {}
                 for shared, rows in plan:
                     batch = [cases[i] for i in rows]
                     for name, runner in runners.items():
-                        bar.set_description(f"{name} {len(batch)} cases of {shared['n_trucks']} trucks")
-                        for case, (record, traj) in zip(batch, _run_batch(runner, name, batch, shared, suite_obj.dt)):
-                            done(record, traj, case)
-                        log.flush()
+                        job = jobs.submit(_batch_job, runner, name, batch, shared, suite_obj.dt, keep,
+                                          here=isinstance(loaded[name], LearnedPolicy))
+                        batches[job] = (name, batch, shared)
+                for job in jobs.as_completed(list(batches)):
+                    name, batch, shared = batches[job]
+                    bar.set_description(f"{name} {len(batch)} cases of {shared['n_trucks']} trucks")
+                    for case, (record, traj) in zip(batch, job.result()):
+                        done(record, traj, case)
+                    log.flush()
                 bar.set_description("sweeps")
                 # the learned policies' here, and any the worker has not begun
                 jobs.wait(list(dict.fromkeys(job for job, _ in sweeps.values())))

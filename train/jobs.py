@@ -27,7 +27,7 @@ import signal
 import sys
 import threading
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 
 class Job:
@@ -147,6 +147,28 @@ class Jobs:
                 job.result()
             except Exception:
                 pass
+
+    def as_completed(self, jobs: list[Job]) -> Iterator[Job]:
+        """Yield each of ``jobs`` once it is done (in no set order), working meanwhile: a job only this process
+        runs (in the given order), else the last one the worker has not begun; waits only while the worker
+        runs the rest."""
+        pending = list(jobs)
+        while pending:
+            ready = [job for job in pending if job.done or (job.future is not None and job.future.done())]
+            if not ready:
+                own = next((job for job in pending if job.future is None), None)
+                if own is None:
+                    own = next((job for job in reversed(pending) if job.future.cancel()), None)
+                if own is None:  # the worker has begun every one left: wait for the first to finish
+                    concurrent.futures.wait([job.future for job in pending],
+                                            return_when=concurrent.futures.FIRST_COMPLETED)
+                    continue
+                own.future = None
+                own._run_here()
+                ready = [own]
+            for job in ready:
+                pending.remove(job)
+                yield job
 
     def close(self) -> None:
         if self._pool is not None:
