@@ -554,3 +554,24 @@ def test_evaluation_without_the_worker_writes_the_same_files(tmp_path, monkeypat
     for name, path in alone.files.items():
         if path.suffix in (".png", ".gif"):
             assert (tmp_path / "worker" / path.relative_to(tmp_path / "alone")).read_bytes() == path.read_bytes(), name
+
+
+def test_batch_episode_metrics_equal_each_episodes_own():
+    """The metrics of a batch, computed per episode length at once, against episode_metrics of every episode
+    (early ends give several lengths); an episode with a non-finite signal is left to episode_metrics (None)."""
+    from platoon_gym.batch_rollout import BatchRollout, batch_rollout
+
+    cases = [suites.Case(s, o, "weak_followers", 4, seed) for s in ("emergency_brake", "thesis", "random")
+             for o in ("descending_even_h0.3", "ascending") for seed in (0, 1)]
+    result = batch_rollout(make_baseline("acc", dt=0.1), per_env_kwargs=[suites.case_env_kwargs(c, 0.1) for c in cases],
+                           seeds=[c.seed for c in cases], n_trucks=4, dt=0.1, label="acc")
+    assert len(set(result.lengths.tolist())) > 2
+    for i, metrics in enumerate(ev.batch_episode_metrics(result)):
+        assert _same_episode(metrics, episode_metrics(result.episode(i))) and metrics["label"] == "acc", cases[i]
+    broken = result.trajectory.acceleration.copy()
+    broken[3, 5, 2] = np.nan
+    spoilt = BatchRollout(dataclasses.replace(result.trajectory, acceleration=broken), result.lengths)
+    metrics = ev.batch_episode_metrics(spoilt)
+    assert metrics[3] is None and all(m is not None for k, m in enumerate(metrics) if k != 3)
+    with pytest.raises(ValueError, match="non-finite values of a"):
+        episode_metrics(spoilt.episode(3))
