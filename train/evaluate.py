@@ -261,10 +261,11 @@ def case_batches(cases: Sequence[Case], dt: float, max_rows: int | None = None) 
             for shared, rows in groups.items() for k in range(0, len(rows), max_rows)]
 
 
-def _run_batch(policy: Any, name: str, cases: Sequence[Case], shared: dict,
-               dt: float) -> Iterable[tuple[dict[str, Any], Any]]:
-    """(record, trajectory or None) of every case of one batch, in order: a policy that cannot drive the
-    batch (e.g. a centralised one on another length) gives every case an error record with its message."""
+def _run_batch(policy: Any, name: str, cases: Sequence[Case], shared: dict, dt: float,
+               keep: set[str]) -> Iterable[tuple[dict[str, Any], Any]]:
+    """(record, trajectory or None) of every case of one batch, in order, the trajectory only for a case in
+    ``keep``: a policy that cannot drive the batch (e.g. a centralised one on another length) gives every case
+    an error record with its message."""
     try:
         result = batch_rollout(policy, per_env_kwargs=[case_env_kwargs(case, dt) for case in cases],
                                seeds=[case.seed for case in cases], label=name, **shared)
@@ -275,26 +276,26 @@ def _run_batch(policy: Any, name: str, cases: Sequence[Case], shared: dict,
             yield error_record(case, name, exc), None
         return
     metrics = batch_episode_metrics(result)
+    tau = np.asarray(result.trajectory.parameters["tau"])
     for i, case in enumerate(cases):
-        traj = result.episode(i)
+        traj = result.episode(i) if case.id in keep or metrics[i] is None else None
         try:
             # an episode the batched metrics left out (non-finite signals): its own metrics raise its error
             episode = metrics[i] if metrics[i] is not None else episode_metrics(traj)
             record = {"policy": name, "case": case.id, **dataclasses.asdict(case), "status": "ok", "error": "",
-                      **episode, "tau": np.asarray(traj.parameters["tau"]).tolist()}
+                      **episode, "tau": tau[i].tolist()}
         except KeyboardInterrupt:
             raise
         except Exception as exc:  # metrics of this episode undefined: the one case fails, as in its own env
             record, traj = error_record(case, name, exc), None
-        yield record, traj
+        yield record, traj if case.id in keep else None
 
 
 def _batch_job(policy: Any, name: str, cases: Sequence[Case], shared: dict, dt: float,
                keep: set[str]) -> list[tuple[dict[str, Any], Any]]:
-    """:func:`_run_batch` as a job (train.jobs): (record, trajectory) of every case, the trajectory only for a
-    case in ``keep`` (the others need not travel back from the worker)."""
-    return [(record, traj if case.id in keep else None)
-            for case, (record, traj) in zip(cases, _run_batch(policy, name, cases, shared, dt))]
+    """:func:`_run_batch` as a job (train.jobs), as a list: (record, trajectory) of every case, the trajectory
+    only for a case in ``keep`` (the others need not travel back from the worker)."""
+    return list(_run_batch(policy, name, cases, shared, dt, keep))
 
 
 def batch_episode_metrics(result: BatchRollout) -> list[dict[str, Any] | None]:
