@@ -147,8 +147,12 @@ class EnvByEnv:
         for module in [*sb3.mlp_extractor.policy_net, sb3.action_net]:
             if module._forward_hooks or module._forward_pre_hooks:
                 return None
-            if type(module) is th.nn.Linear:
-                layers.append((th.nn.functional.linear, (module.weight, module.bias)))
+            if type(module) is th.nn.Linear and module.bias is not None:
+                # what F.linear calls for a 2-D input with a bias (ATen's linear), without its per-call transpose
+                layers.append((lambda h, bias, weight_t, addmm=th.addmm: addmm(bias, h, weight_t),
+                               (module.bias, module.weight.t())))
+            elif type(module) is th.nn.Linear:
+                layers.append((th.nn.functional.linear, (module.weight, None)))
             elif type(module) is th.nn.Tanh:
                 layers.append((th.tanh, ()))
             elif type(module) is th.nn.ReLU and not module.inplace:
