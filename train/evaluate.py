@@ -417,8 +417,9 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
 
     suite_name = suite if isinstance(suite, str) else "custom"
     specs = list(policies) if policies is not None else default_policies()
-    # the baselines' animations and sweeps go to the worker before a learned policy loads (seconds of torch)
-    early = _queue_baselines_early(jobs, specs, suite_obj, gifs) if batched else {}
+    # the baselines' batches, animations and sweeps go to the worker before a learned policy loads (seconds of
+    # torch), so that it runs them meanwhile
+    early, early_batches = _queue_baselines_early(jobs, specs, suite_obj, gifs) if batched else ({}, {})
     loaded = load_policies(specs, suite_obj.dt)
     if n_trucks is None:  # evaluate learned policies on their trained length too
         trained = {int(n) for p in loaded.values() if (n := (getattr(p, "config", None) or {}).get("n_trucks"))}
@@ -487,9 +488,10 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                 batches = {}
                 for shared, rows in plan:
                     batch = [cases[i] for i in rows]
-                    for name, runner in runners.items():
-                        job = jobs.submit(_batch_job, runner, name, batch, shared, suite_obj.dt, keep,
-                                          here=isinstance(loaded[name], LearnedPolicy))
+                    for k, (name, runner) in enumerate(runners.items()):
+                        job = early_batches.get((k, name, tuple(case.id for case in batch))) or jobs.submit(
+                            _batch_job, runner, name, batch, shared, suite_obj.dt, keep,
+                            here=isinstance(loaded[name], LearnedPolicy))
                         batches[job] = (name, batch, shared)
                 for job in jobs.as_completed(list(batches)):
                     name, batch, shared = batches[job]
@@ -561,13 +563,17 @@ def _queue_policy(jobs: Jobs, name: str, runner: Any, suite: Suite, gifs: bool, 
     return queued
 
 
-def _queue_baselines_early(jobs: Jobs, specs: Sequence[str], suite: Suite, gifs: bool) -> dict[int, dict[str, Any]]:
-    """Spec index -> what :func:`_queue_policy` queued, for every spec that is an analytic baseline (they load
-    at once), named as load_policies will name them unless a learned policy before them takes the name (the
-    caller compares). A spec that does not load here is left to load_policies, which names it in its error."""
+def _queue_baselines_early(jobs: Jobs, specs: Sequence[str], suite: Suite,
+                           gifs: bool) -> tuple[dict[int, dict[str, Any]], dict[tuple, Job]]:
+    """Queue for the worker what the analytic baselines among ``specs`` will run (they load at once), before
+    the learned policies load: their batches of the suite's cases, then their animations and sweeps. Returns
+    (spec index -> what :func:`_queue_policy` queued, (spec index, name, case ids) -> batch job). A baseline is
+    named as load_policies will name it unless a learned policy before it takes the name, and a learned policy
+    may add lengths to the suite (its own batches): the caller takes only what matches. A spec that does not
+    load here, or a case that does not, is left to the run, which raises its error in its place."""
     from platoon_gym.baselines import parse_baseline_spec
 
-    queued, names = {}, set()
+    baselines, names = {}, set()
     for i, spec in enumerate(specs):
         try:
             if Path(str(spec)).exists() or parse_baseline_spec(spec) is None:
@@ -580,8 +586,21 @@ def _queue_baselines_early(jobs: Jobs, specs: Sequence[str], suite: Suite, gifs:
         while name in names:
             name, k = f"{base}#{k}", k + 1
         names.add(name)
-        queued[i] = _queue_policy(jobs, name, policy, suite, gifs, here=False)
-    return queued
+        baselines[i] = (name, policy)
+    batches: dict[tuple, Job] = {}
+    try:
+        cases = suite_cases(suite)
+        plan = case_batches(cases, suite.dt)
+    except Exception:
+        plan = []
+    keep = set(suite.figure_cases) | ({suite.gif_case} if suite.gif_case else set())
+    for shared, rows in plan:  # batches first: the figures of their kept episodes wait for them
+        batch = [cases[i] for i in rows]
+        for i, (name, policy) in baselines.items():
+            batches[(i, name, tuple(case.id for case in batch))] = jobs.submit(
+                _batch_job, policy, name, batch, shared, suite.dt, keep)
+    queued = {i: _queue_policy(jobs, name, policy, suite, gifs, here=False) for i, (name, policy) in baselines.items()}
+    return queued, batches
 
 
 def sweep_groups(sweeps: Sequence[Sweep]) -> list[list[Sweep]]:
