@@ -575,3 +575,32 @@ def test_batch_episode_metrics_equal_each_episodes_own():
     assert metrics[3] is None and all(m is not None for k, m in enumerate(metrics) if k != 3)
     with pytest.raises(ValueError, match="non-finite values of a"):
         episode_metrics(spoilt.episode(3))
+
+
+def test_baselines_queued_before_the_learned_policies_load_match_the_final_plan(tmp_path):
+    """The worker gets the baselines' batches, animations and sweeps before any learned policy loads. Here the
+    learned policy comes first and is named "cacc" (so the baseline becomes "cacc#2": everything queued under
+    its first name is queued again) and was trained on 5 trucks (the suite grows by a length: new batches);
+    the run still equals the sequential one."""
+    from stable_baselines3 import PPO
+
+    run = tmp_path / "run"
+    run.mkdir()
+    PPO("MlpPolicy", PlatoonEnv(n_trucks=3, control="ego"), n_steps=16, batch_size=16, seed=0,
+        device="cpu").save(run / "model.zip")
+    (run / "config.yaml").write_text("algo: ppo\nsetup: local\nn_trucks: 5\nname: cacc\n")
+    suite = dataclasses.replace(suites.SUITES["quick"], n_trucks=(4,))
+    specs = [str(run), "cacc", "static_feedback"]
+    batched = ev.evaluate(specs, suite, output=tmp_path / "batched")
+    sequential = ev.evaluate(specs, suite, output=tmp_path / "sequential", batched=False)
+    assert list(batched.policies) == ["cacc", "cacc#2", "static_feedback"] and batched.suite.n_trucks == (4, 5)
+    assert {r["n_trucks"] for r in batched.records} == {4, 5}
+    assert _without_run_fields(tmp_path / "batched" / "metrics.json") == _without_run_fields(
+        tmp_path / "sequential" / "metrics.json")
+    for name in ("results.jsonl", "metrics.csv"):
+        assert (tmp_path / "batched" / name).read_text() == (tmp_path / "sequential" / name).read_text(), name
+    for gif in ("cacc", "cacc#2", "static_feedback"):  # each animation is its own policy's
+        assert (tmp_path / "batched" / "gifs" / f"{gif}.gif").read_bytes() == (
+            tmp_path / "sequential" / "gifs" / f"{gif}.gif").read_bytes()
+    assert (tmp_path / "batched" / "gifs" / "cacc.gif").read_bytes() != (
+        tmp_path / "batched" / "gifs" / "cacc#2.gif").read_bytes()
