@@ -1,5 +1,6 @@
 """The evaluation command (train.evaluate / train.report) on the quick suite:
-every promised file, the numbers against a fresh rollout, errors, interruption."""
+every promised file, the numbers against a fresh rollout, errors, interruption;
+the batched run against one env per case, and its second process (train.jobs)."""
 
 from __future__ import annotations
 

@@ -17,7 +17,11 @@ settings, in practice the same length) run per policy as rows of
 :func:`platoon_gym.batch_rollout.batch_rollout`, at most :data:`MAX_BATCH_ROWS`
 at a time, and every frequency sweep as batches too; a row equals the single
 env's episode, so the numbers are those of one env per case (``batched=False``
-runs it so).
+runs it so). A second process (:mod:`train.jobs`) takes what needs no learned
+model: the analytic baselines' batches, sweeps and animations, queued before
+the learned policies load, and the figures, each queued once its data is there;
+this process runs the learned policies' batches and takes back whatever the
+worker has not begun when it is free.
 
 The suites (scenarios, orderings, limits, lengths, seeds, sweeps) are data in
 :mod:`train.suites`; ``--suite beyond`` runs the neighbourhood of the case
