@@ -527,6 +527,9 @@ def test_jobs_give_the_same_results_in_the_worker_and_here():
             assert local.result() == os.getpid()
             with pytest.raises(ValueError, match="invalid literal for int.*'not a number'"):
                 failing.result()
+        # as_completed: every job once, this process's own and the worker's alike
+        mixed = [jobs.submit(math.comb, 30, k, here=k % 2 == 0) for k in range(8)]
+        assert sorted(job.result() for job in jobs.as_completed(mixed)) == sorted(math.comb(30, k) for k in range(8))
         # a worker that dies: its job, and every later one, runs here
         crashed = jobs.submit(_exit_unless_in, os.getpid())
         if jobs.parallel:

@@ -1,13 +1,15 @@
 """A second process for the independent parts of an evaluation (:mod:`train.evaluate`):
-figures, animations and the analytic baselines' frequency sweeps run there while
-the episodes run here, on the machine's second core.
+the analytic baselines' episodes and frequency sweeps, the animations and the
+figures run there while the learned policies' episodes run here, on the
+machine's second core.
 
 A job is a module-level function of picklable arguments whose result depends on
 its arguments alone (it may write a file), so where it runs does not change what
 it gives. :meth:`Jobs.submit` queues it for the worker process; whoever needs a
-job's result first runs it: :meth:`Jobs.wait` takes back the jobs the worker has
-not started (from the last submitted on, while the worker goes on from the first)
-and runs them here, so neither side idles while the other has work. Without a
+job's result first runs it: :meth:`Jobs.wait` and :meth:`Jobs.as_completed` take
+back the jobs the worker has not started (from the last submitted on, while the
+worker goes on from the first) and run them here, so neither side idles while
+the other has work. Without a
 worker (one CPU, ``processes=False``, a start that failed) every job runs here,
 when it is waited for; a worker that dies has its jobs run here too.
 
