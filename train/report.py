@@ -48,6 +48,22 @@ EPISODE_COLUMNS: tuple[tuple[str, str], ...] = (
 PNG_OPTIONS = {"compress_level": 1}
 
 
+def _save_png(figure: Any, path: Path) -> None:
+    """``figure`` as a PNG at :data:`DPI`: drawn on its Agg canvas and written by Pillow, the pixels of
+    ``figure.savefig(path, dpi=DPI)`` (same dpi, facecolor, no bbox cropping; with its Software and dpi
+    entries) without savefig's own work around the draw, a sixth of a figure's time."""
+    import matplotlib
+    from PIL import Image, PngImagePlugin
+
+    figure.set_dpi(DPI)
+    figure.canvas.draw()
+    width, height = figure.canvas.get_width_height()
+    image = Image.frombuffer("RGBA", (width, height), figure.canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
+    image.save(path, format="png", dpi=(DPI, DPI), pnginfo=info, **PNG_OPTIONS)
+
+
 def json_safe(value: Any) -> Any:
     """``value`` with NaN as None (null) and infinities as "inf" / "-inf", for strict JSON."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -113,7 +129,7 @@ def _string_gain_figure(path: Path, sweep: str, quantity: str, responses: dict, 
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_title(title, fontsize="small")
     ax.legend(loc="best", fontsize="small")
-    figure.savefig(path, dpi=DPI, format="png", pil_kwargs=PNG_OPTIONS)
+    _save_png(figure, path)
 
 
 def _comparison_table(rows: list[dict], policies: Sequence[str], axis: str, levels: Sequence[str],
@@ -129,7 +145,7 @@ def _comparison_figure(path: Path, table: dict, axis: str, levels: Sequence[str]
     ax.set_xticks(np.arange(len(levels)), list(levels))
     ax.set_xlabel(axis)
     ax.set_ylabel(ylabel)
-    figure.savefig(path, dpi=DPI, format="png", pil_kwargs=PNG_OPTIONS)
+    _save_png(figure, path)
 
 
 #: the four panels of a time-series figure [left, bottom, width, height] (figure fractions): where the
@@ -145,7 +161,7 @@ def _time_series_figure(path: Path, traj: Any, title: str) -> None:
     figure.set_layout_engine("none")
     for ax, panel in zip(figure.axes, TIME_SERIES_PANELS):
         ax.set_position(panel)
-    figure.savefig(path, dpi=DPI, format="png", pil_kwargs=PNG_OPTIONS)
+    _save_png(figure, path)
 
 
 def time_series_file(name: str, case_id: str) -> str:
