@@ -608,3 +608,23 @@ def test_baselines_queued_before_the_learned_policies_load_match_the_final_plan(
             tmp_path / "sequential" / "gifs" / f"{gif}.gif").read_bytes()
     assert (tmp_path / "batched" / "gifs" / "cacc.gif").read_bytes() != (
         tmp_path / "batched" / "gifs" / "cacc#2.gif").read_bytes()
+
+
+def test_report_pngs_have_the_pixels_savefig_gives(tmp_path):
+    """report._save_png (the canvas drawn, Pillow writing) against matplotlib's savefig at the same dpi: the same
+    pixels and dpi, for a constrained-layout figure and a fixed-layout time series."""
+    from PIL import Image
+
+    from platoon_gym.plotting import plot_string_gain, plot_time_series
+    from platoon_gym.train import report
+
+    omegas = np.geomspace(0.1, 5.0, 50)
+    traj = rollout(PlatoonEnv(**suites.case_env_kwargs(suites.Case("hard_brake", "descending", "tight", 4, 0), 0.1)),
+                   make_baseline("acc", dt=0.1), seed=0)
+    for k, make in enumerate((lambda: plot_string_gain(omegas, {"1/(1+jw)": 1 / np.hypot(1, omegas)}, title="g"),
+                              lambda: plot_time_series(traj, title="acc"))):
+        ours, theirs = make(), make()
+        report._save_png(ours, tmp_path / f"ours{k}.png")
+        theirs.savefig(tmp_path / f"theirs{k}.png", dpi=report.DPI, format="png")
+        a, b = Image.open(tmp_path / f"ours{k}.png"), Image.open(tmp_path / f"theirs{k}.png")
+        assert a.info["dpi"] == b.info["dpi"] and np.array_equal(np.asarray(a), np.asarray(b)), k
