@@ -1,5 +1,6 @@
 """The evaluation command (train.evaluate / train.report) on the quick suite:
-every promised file, the numbers against a fresh rollout, errors, interruption."""
+every promised file, the numbers against a fresh rollout, errors, interruption;
+the batched run against one env per case, and its second process (train.jobs)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import dataclasses
 import itertools
 import json
 import math
+import os
 import re
 import subprocess
 import sys
@@ -380,3 +382,254 @@ def test_baseline_options_on_the_command_line():
         ev.load_policies(["static_feedback:margin"], dt=0.1)
     with pytest.raises(ValueError, match="unknown option.*marg"):
         ev.load_policies(["static_feedback:marg=2"], dt=0.1)
+
+
+# --- batched evaluation = one env per case ----------------------------------------------------------
+
+
+def _without_run_fields(path: Path) -> dict:
+    """metrics.json without what differs between two runs of the same numbers: wall time and command."""
+    data = json.loads(path.read_text())
+    del data["meta"]["wall_time_s"], data["meta"]["command"]
+    return data
+
+
+def _identical(a, b) -> bool:
+    """Equal bit for bit: arrays (NaN where NaN, same dtype and shape; a numpy scalar as a 0-d array), dicts
+    of them, or plain values."""
+    if isinstance(b, dict):
+        return isinstance(a, dict) and a.keys() == b.keys() and all(_identical(a[k], b[k]) for k in b)
+    if isinstance(b, (np.ndarray, np.generic)):
+        a, b = np.asarray(a), np.asarray(b)
+        return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=b.dtype.kind == "f")
+    return type(a) is type(b) and a == b
+
+
+def test_batched_evaluation_equals_one_env_per_case(tmp_path, monkeypatch):
+    """The batched run (cases as rows of batches, cut small here so that each length's group is several
+    batches, and sweeps as batches) against the sequential one (one env per case and per frequency): every
+    record field, the record order, the kept trajectories, the sweeps and every file of numbers are the same.
+    The policies: baselines, the shipped local policy (its network runs env by env, EnvByEnv) and a
+    centralised policy for 2 followers, which drives the 3-truck cases and fails on the 4-truck ones."""
+    from stable_baselines3 import PPO
+
+    PPO("MlpPolicy", PlatoonEnv(n_trucks=3), n_steps=16, batch_size=16, seed=0, device="cpu").save(tmp_path / "central")
+    suite = suites.Suite(scenarios=("thesis", "emergency_brake"), orderings=("descending", "descending_even_h0.3"),
+                         limits=("tight", "weak_followers"), n_trucks=(3, 4), seeds=(0, 1),
+                         # two sweeps of one group (the same settings): their rows share batches where their
+                         # lengths agree; the centralised policy drives the 3-truck one only
+                         sweeps=(*suites.SUITES["quick"].sweeps,
+                                 dataclasses.replace(suites.SUITES["quick"].sweeps[0], name="three",
+                                                     env={"n_trucks": 3, "tau": [1.0, 0.6, 1.2], "h": 0.5})),
+                         figure_cases=("emergency_brake/descending_even_h0.3/weak_followers/n3/s0",))
+    specs = ["cacc", "acc", str(ROOT / "pretrained" / "ppo_local_heterogeneous"), str(tmp_path / "central.zip")]
+    monkeypatch.setattr(ev, "MAX_BATCH_ROWS", 5)
+    cases = suites.suite_cases(suite)
+    assert [len(rows) for _, rows in ev.case_batches(cases, suite.dt)] == [5, 5, 5, 1] * 2  # 16 per length
+    batched = ev.evaluate(specs, suite, output=tmp_path / "batched", gifs=False, trust_model_code=True)
+    sequential = ev.evaluate(specs, suite, output=tmp_path / "sequential", gifs=False, batched=False,
+                             trust_model_code=True)
+
+    names = list(sequential.policies)
+    assert [(r["case"], r["policy"]) for r in sequential.records] == [(c.id, n) for c in cases for n in names]
+    assert len(batched.records) == len(sequential.records)
+    for got, want in zip(batched.records, sequential.records):
+        assert got.keys() == want.keys() and all(_same(got[k], want[k]) for k in want), (want["policy"], want["case"])
+    failed = [r for r in sequential.records if r["status"] != "ok"]
+    assert {(r["policy"], r["n_trucks"]) for r in failed} == {("central", 4)} and len(failed) == 16
+    assert "trained on 2 followers" in failed[0]["error"]
+    ok = [r for r in sequential.records if r["status"] == "ok"]
+    assert any(r["collided"] for r in ok) and len({r["n_steps"] for r in ok}) > 2  # early ends in the batches
+    assert list(batched.trajectories) == list(sequential.trajectories) and len(sequential.trajectories) == 4
+    for key, traj in sequential.trajectories.items():
+        for field in dataclasses.fields(traj):
+            a, b = getattr(batched.trajectories[key], field.name), getattr(traj, field.name)
+            assert _identical(a, b), (key, field.name)
+    assert batched.sweeps.keys() == sequential.sweeps.keys()
+    assert list(sequential.sweeps["homogeneous"]) == names[:3]  # central cannot drive the 4-truck sweep
+    assert list(sequential.sweeps["three"]) == names
+    for sweep, by_policy in sequential.sweeps.items():
+        assert list(batched.sweeps[sweep]) == list(by_policy)
+        for name, response in by_policy.items():
+            assert json.dumps(batched.sweeps[sweep][name].to_dict()) == json.dumps(response.to_dict()), (sweep, name)
+    assert batched.errors == sequential.errors and len(sequential.errors) == 1
+    for name in ("results.jsonl", "metrics.csv"):
+        assert (tmp_path / "batched" / name).read_text() == (tmp_path / "sequential" / name).read_text(), name
+    assert _without_run_fields(tmp_path / "batched" / "metrics.json") == _without_run_fields(
+        tmp_path / "sequential" / "metrics.json")
+
+
+def _observations(n_trucks: int, n_envs: int, steps: int) -> list[np.ndarray]:
+    """Batched observations (n_envs, n_trucks - 1, 12) of heterogeneous platoons under random actions."""
+    from platoon_gym.vector_env import PlatoonVectorEnv
+
+    envs = PlatoonVectorEnv(n_envs, n_trucks=n_trucks, randomize={"tau": (0.4, 1.2)}, scenario="random")
+    obs, _ = envs.reset(seed=0)
+    rng, out = np.random.default_rng(0), [obs]
+    for _ in range(steps):
+        obs, *_ = envs.step(rng.uniform(-1, 1, envs.action_space.shape).astype(np.float32))
+        out.append(obs)
+    return out
+
+
+@pytest.mark.parametrize("setup", ["local", "centralised"])
+def test_env_by_env_predict_equals_each_env_alone(tmp_path, setup):
+    """A learned policy on a batch of envs (EnvByEnv) gives every env exactly the actions that env gets on its own,
+    although torch's matmul rounds differently with the number of rows in a call (shown here too)."""
+    from stable_baselines3 import PPO
+
+    from platoon_gym.train.policies import load_policy
+
+    if setup == "local":
+        policy = load_policy(str(ROOT / "pretrained" / "ppo_local_heterogeneous"), dt=0.1)
+        lengths = (4, 6, 10)
+    else:
+        PPO("MlpPolicy", PlatoonEnv(n_trucks=4), n_steps=16, batch_size=16, seed=1, device="cpu").save(tmp_path / "c")
+        policy = load_policy(str(tmp_path / "c.zip"), dt=0.1, trust=True)
+        lengths = (4,)
+    runner = ev.batch_runner(policy)
+    assert isinstance(runner, ev.EnvByEnv) and runner._layers is not None  # the direct path, not the fallback
+    whole_batch_differs = False
+    for n_trucks in lengths:
+        for obs in _observations(n_trucks, n_envs=37, steps=20):
+            alone = np.stack([policy.predict(one)[0] for one in obs])
+            np.testing.assert_array_equal(runner.predict(obs)[0], alone)
+            whole_batch_differs |= not np.array_equal(policy.predict(obs)[0], alone)
+    assert whole_batch_differs  # the reason for EnvByEnv: one call for the whole batch does not reproduce it
+    np.testing.assert_array_equal(runner.predict(obs[0])[0], policy.predict(obs[0])[0])  # one env: the policy itself
+    if setup == "centralised":
+        with pytest.raises(ValueError, match="trained on 3 followers"):
+            runner.predict(_observations(5, n_envs=2, steps=0)[0])
+
+
+# --- the second process (train.jobs) ---------------------------------------------------------------
+
+
+def _exit_unless_in(pid: int) -> str:
+    """A job that kills the worker it runs in (never the test's own process)."""
+    if os.getpid() != pid:
+        os._exit(3)
+    return "here"
+
+
+def test_jobs_give_the_same_results_in_the_worker_and_here():
+    from platoon_gym.train.jobs import Jobs
+
+    with Jobs() as jobs:
+        where = jobs.submit(os.getpid)
+        if jobs.parallel:  # let the worker take it (a job not yet begun when its result is asked for runs here)
+            where.future.result(timeout=120)
+        assert (where.result() != os.getpid()) == jobs.parallel
+        for wait_first in (False, True):  # taken by the worker or by this process: the same results
+            value = jobs.submit(math.comb, 40, 20)
+            failing = jobs.submit(int, "not a number")
+            unpicklable = jobs.submit(len, (lambda: 0, 1))  # a lambda cannot go to the worker: it runs here
+            local = jobs.submit(os.getpid, here=True)
+            if wait_first:
+                jobs.wait()
+            assert value.result() == math.comb(40, 20) and unpicklable.result() == 2
+            assert local.result() == os.getpid()
+            with pytest.raises(ValueError, match="invalid literal for int.*'not a number'"):
+                failing.result()
+        # as_completed: every job once, this process's own and the worker's alike
+        mixed = [jobs.submit(math.comb, 30, k, here=k % 2 == 0) for k in range(8)]
+        assert sorted(job.result() for job in jobs.as_completed(mixed)) == sorted(math.comb(30, k) for k in range(8))
+        # a worker that dies: its job, and every later one, runs here
+        crashed = jobs.submit(_exit_unless_in, os.getpid())
+        if jobs.parallel:
+            from concurrent.futures import wait
+            from concurrent.futures.process import BrokenProcessPool
+
+            wait([crashed.future], timeout=120)
+            assert isinstance(crashed.future.exception(), BrokenProcessPool)
+        assert crashed.result() == "here" and jobs.submit(os.getpid).result() == os.getpid()
+        assert not jobs.parallel
+    with Jobs(processes=False) as jobs:
+        assert not jobs.parallel and jobs.submit(os.getpid).result() == os.getpid()
+
+
+def test_evaluation_without_the_worker_writes_the_same_files(tmp_path, monkeypatch):
+    """The quick suite with a worker (figures, animations, the baselines' sweeps there) and without one:
+    the same numbers, and the same figures and animations, byte for byte."""
+    from platoon_gym.train import jobs as jobs_module
+
+    with_worker = ev.evaluate(POLICIES, "quick", output=tmp_path / "worker")
+    monkeypatch.setattr(jobs_module, "usable_cpus", lambda: 1)
+    alone = ev.evaluate(POLICIES, "quick", output=tmp_path / "alone")
+    assert _without_run_fields(tmp_path / "worker" / "metrics.json") == _without_run_fields(
+        tmp_path / "alone" / "metrics.json")
+    assert list(with_worker.files) == list(alone.files)
+    for name, path in alone.files.items():
+        if path.suffix in (".png", ".gif"):
+            assert (tmp_path / "worker" / path.relative_to(tmp_path / "alone")).read_bytes() == path.read_bytes(), name
+
+
+def test_batch_episode_metrics_equal_each_episodes_own():
+    """The metrics of a batch, computed per episode length at once, against episode_metrics of every episode
+    (early ends give several lengths); an episode with a non-finite signal is left to episode_metrics (None)."""
+    from platoon_gym.batch_rollout import BatchRollout, batch_rollout
+
+    cases = [suites.Case(s, o, "weak_followers", 4, seed) for s in ("emergency_brake", "thesis", "random")
+             for o in ("descending_even_h0.3", "ascending") for seed in (0, 1)]
+    result = batch_rollout(make_baseline("acc", dt=0.1), per_env_kwargs=[suites.case_env_kwargs(c, 0.1) for c in cases],
+                           seeds=[c.seed for c in cases], n_trucks=4, dt=0.1, label="acc")
+    assert len(set(result.lengths.tolist())) > 2
+    for i, metrics in enumerate(ev.batch_episode_metrics(result)):
+        assert _same_episode(metrics, episode_metrics(result.episode(i))) and metrics["label"] == "acc", cases[i]
+    broken = result.trajectory.acceleration.copy()
+    broken[3, 5, 2] = np.nan
+    spoilt = BatchRollout(dataclasses.replace(result.trajectory, acceleration=broken), result.lengths)
+    metrics = ev.batch_episode_metrics(spoilt)
+    assert metrics[3] is None and all(m is not None for k, m in enumerate(metrics) if k != 3)
+    with pytest.raises(ValueError, match="non-finite values of a"):
+        episode_metrics(spoilt.episode(3))
+
+
+def test_baselines_queued_before_the_learned_policies_load_match_the_final_plan(tmp_path):
+    """The worker gets the baselines' batches, animations and sweeps before any learned policy loads. Here the
+    learned policy comes first and is named "cacc" (so the baseline becomes "cacc#2": everything queued under
+    its first name is queued again) and was trained on 5 trucks (the suite grows by a length: new batches);
+    the run still equals the sequential one."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(ROOT / "pretrained" / "ppo_local_heterogeneous", run)
+    config = (run / "config.yaml").read_text()
+    assert "\nn_trucks: 4\n" in config and "\nname: ppo_local_heterogeneous\n" in config
+    (run / "config.yaml").write_text(config.replace("\nn_trucks: 4\n", "\nn_trucks: 5\n")
+                                     .replace("\nname: ppo_local_heterogeneous\n", "\nname: cacc\n"))
+    suite = dataclasses.replace(suites.SUITES["quick"], n_trucks=(4,))
+    specs = [str(run), "cacc", "static_feedback"]
+    batched = ev.evaluate(specs, suite, output=tmp_path / "batched")
+    ev.evaluate(specs, suite, output=tmp_path / "sequential", batched=False)
+    assert list(batched.policies) == ["cacc", "cacc#2", "static_feedback"] and batched.suite.n_trucks == (4, 5)
+    assert {r["n_trucks"] for r in batched.records} == {4, 5}
+    assert _without_run_fields(tmp_path / "batched" / "metrics.json") == _without_run_fields(
+        tmp_path / "sequential" / "metrics.json")
+    for name in ("results.jsonl", "metrics.csv"):
+        assert (tmp_path / "batched" / name).read_text() == (tmp_path / "sequential" / name).read_text(), name
+    for gif in ("cacc", "cacc#2", "static_feedback"):  # each animation is its own policy's
+        assert (tmp_path / "batched" / "gifs" / f"{gif}.gif").read_bytes() == (
+            tmp_path / "sequential" / "gifs" / f"{gif}.gif").read_bytes()
+    assert (tmp_path / "batched" / "gifs" / "cacc.gif").read_bytes() != (
+        tmp_path / "batched" / "gifs" / "cacc#2.gif").read_bytes()
+
+
+def test_report_pngs_have_the_pixels_savefig_gives(tmp_path):
+    """report._save_png (the canvas drawn, Pillow writing) against matplotlib's savefig at the same dpi: the same
+    pixels and dpi, for a constrained-layout figure and a fixed-layout time series."""
+    from PIL import Image
+
+    from platoon_gym.plotting import plot_string_gain, plot_time_series
+    from platoon_gym.train import report
+
+    omegas = np.geomspace(0.1, 5.0, 50)
+    traj = rollout(PlatoonEnv(**suites.case_env_kwargs(suites.Case("hard_brake", "descending", "tight", 4, 0), 0.1)),
+                   make_baseline("acc", dt=0.1), seed=0)
+    for k, make in enumerate((lambda: plot_string_gain(omegas, {"1/(1+jw)": 1 / np.hypot(1, omegas)}, title="g"),
+                              lambda: plot_time_series(traj, title="acc"))):
+        ours, theirs = make(), make()
+        report._save_png(ours, tmp_path / f"ours{k}.png")
+        theirs.savefig(tmp_path / f"theirs{k}.png", dpi=report.DPI, format="png")
+        a, b = Image.open(tmp_path / f"ours{k}.png"), Image.open(tmp_path / f"theirs{k}.png")
+        assert a.info["dpi"] == b.info["dpi"] and np.array_equal(np.asarray(a), np.asarray(b)), k
