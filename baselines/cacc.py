@@ -129,6 +129,8 @@ class CaccPolicy(BaselinePolicy):
         self.gains = gains
         self.poles = tuple(complex(p) if complex(p).imag else float(complex(p).real) for p in np.ravel(poles))
         self._coefficients = monic_polynomial_from_poles(self.poles, 3)  # validates the poles even when gains are given
+        if not all(complex(p).real < 0.0 for p in self.poles):  # an unstable follower loop is no baseline
+            raise ValueError(f"poles must be stable (real part < 0 rad/s), got {self.poles}")
 
     def gains_for(self, tau: np.ndarray) -> CaccGains:
         """Gains used for followers with driveline constants ``tau`` (arrays broadcast like tau)."""

@@ -78,10 +78,16 @@ PREDICTIONS: tuple[str, ...] = ("hold", "hold_command", "worst_case")
 DEFAULT_CACHE_SIZE = 64
 
 
+#: the longest horizon [control periods]: the QP grows with horizon x followers, and one of 1000
+#: periods (100 s at dt = 0.1, far beyond any braking manoeuvre) already takes seconds per step
+HORIZON_MAX = 1000
+
+
 def check_horizon(horizon: Any) -> int:
-    """``horizon`` as an int >= 1, else a ValueError naming it."""
-    if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or horizon < 1:
-        raise ValueError(f"horizon must be an integer >= 1 (control periods), got {horizon!r}")
+    """``horizon`` as an int in 1..HORIZON_MAX, else a ValueError naming it."""
+    if (isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or horizon < 1
+            or horizon > HORIZON_MAX):
+        raise ValueError(f"horizon must be an integer in 1..{HORIZON_MAX} (control periods), got {horizon!r}")
     return int(horizon)
 
 

@@ -29,6 +29,11 @@ from platoon_gym.baselines.policy import BaselinePolicy, string_gain_pairs
 from platoon_gym.observation import ACCELERATION, PREDECESSOR_ACCELERATION, RELATIVE_SPEED, SPACING_ERROR, TAU, H
 
 
+#: the largest standing margin [m]: beyond a kilometre the "gap" is no platoon, and the term e - M
+#: would dwarf every other in the command
+MARGIN_MAX = 1e3
+
+
 class StaticFeedbackPolicy(BaselinePolicy):
     """Static feedback (24); default gains k1 = 1, k2 = 2 (error poles at -1).
     ``margin`` [m]: the extra gap it keeps (finite, >= 0; module docstring); its
@@ -44,9 +49,9 @@ class StaticFeedbackPolicy(BaselinePolicy):
             raise ValueError(f"gains must be finite, got {gains!r}")
         self.gains = gains
         if isinstance(margin, bool) or not isinstance(margin, (int, float, np.integer, np.floating)) or not (
-            np.isfinite(margin) and margin >= 0.0
+            np.isfinite(margin) and 0.0 <= margin <= MARGIN_MAX
         ):
-            raise ValueError(f"margin must be a finite number >= 0 (the extra gap in m), got {margin!r}")
+            raise ValueError(f"margin must be a number in [0, {MARGIN_MAX:g}] (the extra gap in m), got {margin!r}")
         self.margin = float(margin)
         if self.margin:
             self.name = f"static_feedback+{self.margin:g}m"

@@ -243,7 +243,7 @@ class PlatoonEnv(gym.Env):
             if np.iscomplexobj(action):  # the cast would drop the imaginary part with only a warning
                 raise TypeError
             array = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ValueError(f"action must be real numbers with shape {shape}, got {action!r}") from None
         if array.shape != shape:
             if array.size == shape[0] and array.ndim <= 1:

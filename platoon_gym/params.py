@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import reprlib
 from typing import Any, Mapping, Sequence, Union
 
 import numpy as np
@@ -50,7 +51,7 @@ POLE_DECAY_MIN = 1e-3
 def _per_truck(name: str, value: Any, n_trucks: int) -> np.ndarray:
     """Broadcast a scalar or check a per-truck sequence, then range-check every value."""
     parameter = TRUCK_PARAMETER[name]
-    refusal = f"{name} must be a number or a sequence of {n_trucks} numbers, got {value!r}"
+    refusal = f"{name} must be a number or a sequence of {n_trucks} numbers, got {reprlib.repr(value)}"
     if isinstance(value, (str, bytes, Mapping)):
         raise ValueError(refusal)
     try:
@@ -58,13 +59,21 @@ def _per_truck(name: str, value: Any, n_trucks: int) -> np.ndarray:
     except (TypeError, ValueError):
         raise ValueError(refusal) from None
     if array.dtype.kind == "O" and all(isinstance(x, numbers.Real) and not isinstance(x, bool) for x in array.flat):
-        array = array.astype(np.float64)  # e.g. Fractions, or numbers of mixed types
+        try:
+            array = array.astype(np.float64)  # e.g. Fractions, or numbers of mixed types
+        except OverflowError:
+            raise ValueError(f"{refusal}: beyond the range of a float; each value must be "
+                             f"{parameter.bounds.describe(parameter.unit)}") from None
     if array.dtype.kind not in "iuf":  # bools, strings, complex, None
         raise ValueError(refusal)
     if (array.ndim and not isinstance(value, np.ndarray)  # a list: numpy reads [True, 1.0] as floats
             and any(isinstance(x, (bool, np.bool_)) for x in np.asarray(value, dtype=object).ravel())):
         raise ValueError(refusal)
-    array = array.astype(np.float64)
+    try:
+        array = array.astype(np.float64)
+    except OverflowError:  # an int beyond float's range, e.g. 10**400
+        raise ValueError(f"{refusal}: beyond the range of a float; each value must be "
+                         f"{parameter.bounds.describe(parameter.unit)}") from None
     if array.ndim == 0:
         array = np.full(n_trucks, float(array))
     elif array.ndim != 1 or array.size != n_trucks:
@@ -85,8 +94,8 @@ def check_leader_poles(poles: Any) -> tuple[complex, ...]:
         raise ValueError(f"leader_poles must be a sequence of 3 numbers (complex ones in conjugate pairs), got {poles!r}")
     try:
         array = np.asarray(poles, dtype=complex).ravel()
-    except (TypeError, ValueError):
-        raise ValueError(f"leader_poles must be a sequence of 3 numbers, got {poles!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"leader_poles must be a sequence of 3 finite numbers, got {reprlib.repr(poles)}") from None
     if array.size != 3 or not np.all(np.isfinite(array)):
         raise ValueError(f"leader_poles must be 3 finite numbers, got {poles!r}")
     if not np.all(array.real <= -POLE_DECAY_MIN) or np.any(np.abs(array) > POLE_MAGNITUDE_MAX):
@@ -179,7 +188,8 @@ class PlatoonConfig:
         _choice("order", self.order, ORDERS)
         _choice("order_scope", self.order_scope, ORDER_SCOPES)
         _choice("leader_saturation", self.leader_saturation, LEADER_SATURATION_MODES)
-        check_number("v_ref", self.v_ref, V_REF_BOUNDS, "m/s")
+        # stored as a float: a Fraction or a numpy scalar would reach the compiled step as its own type
+        object.__setattr__(self, "v_ref", check_number("v_ref", self.v_ref, V_REF_BOUNDS, "m/s"))
         object.__setattr__(self, "leader_poles", check_leader_poles(self.leader_poles))
         ranges = self._check_randomize()
         conflicts = sorted(set(ranges) & explicit)

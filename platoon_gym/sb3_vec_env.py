@@ -44,7 +44,7 @@ from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from platoon_gym.observation import N_FEATURES
-from platoon_gym.vector_env import make_batch_task
+from platoon_gym.vector_env import make_batch_task, numeric_actions
 
 AGENT_MODES = ("platoon", "follower")
 INFO_MODES = ("full", "minimal")
@@ -103,6 +103,7 @@ class PlatoonSB3VecEnv(VecEnv):
         action_space = gym.spaces.Box(-1.0, 1.0, shape=(n_obs_rows,), dtype=np.float32)
         self._generators: list[np.random.Generator | None] = [None] * n
         self._actions: np.ndarray | None = None
+        self._was_reset = False
         self._renderer = None
         self.observation_space, self.action_space = observation_space, action_space
         self._subenvs = [_SubEnv(self, k // self.per_platoon, k % self.per_platoon + 1 if agents == "follower" else None)
@@ -122,14 +123,36 @@ class PlatoonSB3VecEnv(VecEnv):
         options = [self._options[row * k] or self._drawn_options(row, self._seeds[row * k]) for row in range(n)]
         self.task.reset_rows(list(range(n)), self._generators, options)
         self.reset_infos = self._infos(None)
+        self._was_reset = True
         self._reset_seeds()
         self._reset_options()
         return self._observation()
 
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """SB3's: sub-env i gets ``seed + i`` at the next reset; ``seed`` an integer >= 0 or None."""
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
+        return super().seed(None if seed is None else int(seed))
+
+    def set_options(self, options: list[dict] | dict | None = None) -> None:
+        """SB3's: reset options for every sub-env (one mapping) or one mapping (or None) per sub-env."""
+        if options is not None and not isinstance(options, Mapping):
+            if (isinstance(options, (str, bytes)) or not isinstance(options, Sequence) or len(options) != self.num_envs
+                    or not all(o is None or isinstance(o, Mapping) for o in options)):
+                raise ValueError(f"options must be None, a mapping, or a list of {self.num_envs} mappings (one per "
+                                 f"sub-env), got {options!r}")
+        super().set_options(dict(options) if isinstance(options, Mapping) else options)
+
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.task.batch.n_platoons, -1)
+        shape = (self.num_envs, *self.action_space.shape)
+        array = numeric_actions(actions, shape)
+        if array.size != int(np.prod(shape)) or array.ndim > len(shape):
+            raise ValueError(f"actions must have shape {shape} (sub-envs, rows), got shape {array.shape}")
+        self._actions = array.reshape(self.task.batch.n_platoons, -1)
 
     def step_wait(self) -> VecEnvStepReturn:
+        if not self._was_reset:
+            raise RuntimeError("PlatoonSB3VecEnv: call reset() before the first step")
         task, k = self.task, self.per_platoon
         reward, terminated, truncated = task.step(self._actions)
         if self.agents == "follower":  # each follower's own weighted terms

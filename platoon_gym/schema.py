@@ -51,7 +51,10 @@ def check_number(name: str, value: Any, bounds: Bounds, unit: str = "") -> float
     """``value`` as a float, or a ValueError naming ``name`` and the allowed range."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ValueError(f"{name} must be {bounds.describe(unit)}, got {value!r} ({type(value).__name__})")
-    number = float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # an int beyond float's range, e.g. 10**400
+        raise ValueError(f"{name} must be {bounds.describe(unit)}, got an integer beyond the range of a float") from None
     if not bounds.contains(number):
         raise ValueError(f"{name} must be {bounds.describe(unit)}, got {value!r}")
     return number

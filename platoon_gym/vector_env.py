@@ -192,7 +192,7 @@ class PlatoonVectorEnv(VectorEnv):
     def step(self, actions):
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
-        actions = _numeric_actions(actions, self.action_space.shape)
+        actions = numeric_actions(actions, self.action_space.shape)
         if actions.shape != self.action_space.shape:
             raise ValueError(f"actions must have shape {self.action_space.shape}, got {actions.shape}")
         resets = self._autoreset.any()
@@ -225,13 +225,13 @@ class PlatoonVectorEnv(VectorEnv):
             self._renderer = None
 
 
-def _numeric_actions(actions: Any, shape: tuple[int, ...]) -> np.ndarray:
+def numeric_actions(actions: Any, shape: tuple[int, ...]) -> np.ndarray:
     """``actions`` as float64, or a ValueError naming them (a cast would drop an imaginary part)."""
     try:
         if np.iscomplexobj(actions):
             raise TypeError
         return np.asarray(actions, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"actions must be real numbers with shape {shape}, got {actions!r}") from None
 
 

@@ -109,7 +109,7 @@ def test_static_feedback_margin_holds_a_larger_gap_at_rest() -> None:
         np.testing.assert_array_equal(policy.analytic_string_gain(omegas, [1.0, 0.5, 0.9], [0.5] * 3)[key],
                                       StaticFeedbackPolicy().analytic_string_gain(omegas, [1.0, 0.5, 0.9], [0.5] * 3)[key])
     for bad in (-1.0, float("nan"), True, "2"):
-        with pytest.raises(ValueError, match="margin must be a finite number >= 0"):
+        with pytest.raises(ValueError, match="margin must be a number in \\[0, 1000\\]"):
             StaticFeedbackPolicy(margin=bad)
 
 

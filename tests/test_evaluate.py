@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("quick")
-    return ev.evaluate(POLICIES, "quick", output=out), out
+    return ev.evaluate(POLICIES, "quick", output=out, optimum=False), out
 
 
 def _fresh(case: suites.Case, name: str, dt: float) -> dict:
@@ -177,7 +177,8 @@ def test_cli_writes_the_report(tmp_path):
     for name in ("report.md", "metrics.csv", "metrics.json", "results.jsonl"):
         assert (out / name).is_file()
     assert not (out / "gifs").exists()
-    assert len((out / "results.jsonl").read_text().splitlines()) == len(suites.suite_cases(suites.SUITES["quick"]))
+    # the policy's episode and the optimum's, per case
+    assert len((out / "results.jsonl").read_text().splitlines()) == 2 * len(suites.suite_cases(suites.SUITES["quick"]))
 
 
 def test_bad_policy_and_suite_give_clear_errors(tmp_path):
@@ -200,7 +201,7 @@ def test_interrupted_run_writes_a_partial_report(tmp_path):
         if len(seen) == 3:
             raise KeyboardInterrupt
 
-    result = ev.evaluate(POLICIES, "quick", output=tmp_path, on_episode=stop_after_three)
+    result = ev.evaluate(POLICIES, "quick", output=tmp_path, on_episode=stop_after_three, optimum=False)
     assert result.partial and len(result.records) == 3
     report = (tmp_path / "report.md").read_text()
     assert "PARTIAL REPORT" in report and "after 3 of" in report
@@ -219,7 +220,7 @@ def test_saved_sb3_model_runs_through_the_same_command(tmp_path):
     suite = suites.Suite(scenarios=("thesis",), orderings=("descending",), limits=("tight",), n_trucks=(4, 10), seeds=(0,))
     with pytest.raises(ValueError, match="model.zip.*trust"):  # SB3's own load unpickles: only when trusted
         ev.evaluate([str(tmp_path / "model.zip"), "acc"], suite, output=tmp_path / "refused", gifs=False)
-    result = ev.evaluate([str(tmp_path / "model.zip"), "acc"], suite, output=tmp_path / "out", gifs=False,
+    result = ev.evaluate([str(tmp_path / "model.zip"), "acc"], suite, output=tmp_path / "out", gifs=False, optimum=False,
                          trust_model_code=True)
     assert [r["status"] for r in result.records] == ["ok"] * 4
     assert {r["policy"] for r in result.records} == {"model", "acc"}
@@ -268,7 +269,8 @@ def test_defaults_find_local_pretrained_policies_and_overrides_apply(tmp_path):
         (tmp_path / name / "config.yaml").write_text(f"setup: {setup}\n")
     (tmp_path / "empty").mkdir()
     # only local policies drive the default suite's 10-truck platoons
-    assert ev.default_policies(tmp_path) == [*ev.DEFAULT_BASELINES, str(tmp_path / "ppo_local")]
+    assert ev.default_policies(tmp_path) == [*ev.DEFAULT_BASELINES, str(tmp_path / "ppo_local"),
+                                             ev.SAFE_PREFIX + str(tmp_path / "ppo_local")]
     assert {c.seed for c in suites.suite_cases(suites.get_suite("quick", seeds=[3, 4]))} == {3, 4}
     # an override reaches the groups too, even those with lengths and seeds of their own
     perturbed = suites.suite_cases(suites.get_suite("beyond_perturbed", seeds=[7], n_trucks=[5]))
@@ -352,7 +354,7 @@ def test_case_groups_are_reported_row_by_row(tmp_path):
               suites.CaseGroup("long", ("emergency_brake",), ("descending_even_h0.3",), ("weak_followers",), (4,), (0,)))
     suite = suites.suite_of_groups(groups)
     specs = ["static_feedback", "static_feedback:margin=2", str(tmp_path / "central.zip")]
-    result = ev.evaluate(specs, suite, output=tmp_path / "out", gifs=False, trust_model_code=True)  # our own zip
+    result = ev.evaluate(specs, suite, output=tmp_path / "out", gifs=False, trust_model_code=True, optimum=False)  # our own zip
     assert list(result.policies) == ["static_feedback", "static_feedback+2m", "central"]
     report = (tmp_path / "out" / "report.md").read_text()
     section = report[report.index("## Case groups"):]
@@ -431,7 +433,8 @@ def test_batched_evaluation_equals_one_env_per_case(tmp_path, monkeypatch):
                              trust_model_code=True)
 
     names = list(sequential.policies)
-    assert [(r["case"], r["policy"]) for r in sequential.records] == [(c.id, n) for c in cases for n in names]
+    assert [(r["case"], r["policy"]) for r in sequential.records] == [(c.id, n) for c in cases
+                                                                      for n in [*names, "optimum"]]
     assert len(batched.records) == len(sequential.records)
     for got, want in zip(batched.records, sequential.records):
         assert got.keys() == want.keys() and all(_same(got[k], want[k]) for k in want), (want["policy"], want["case"])
@@ -553,9 +556,9 @@ def test_evaluation_without_the_worker_writes_the_same_files(tmp_path, monkeypat
     the same numbers, and the same figures and animations, byte for byte."""
     from platoon_gym.train import jobs as jobs_module
 
-    with_worker = ev.evaluate(POLICIES, "quick", output=tmp_path / "worker")
+    with_worker = ev.evaluate(POLICIES, "quick", output=tmp_path / "worker", optimum=False)
     monkeypatch.setattr(jobs_module, "usable_cpus", lambda: 1)
-    alone = ev.evaluate(POLICIES, "quick", output=tmp_path / "alone")
+    alone = ev.evaluate(POLICIES, "quick", output=tmp_path / "alone", optimum=False)
     assert _without_run_fields(tmp_path / "worker" / "metrics.json") == _without_run_fields(
         tmp_path / "alone" / "metrics.json")
     assert list(with_worker.files) == list(alone.files)
@@ -600,8 +603,8 @@ def test_baselines_queued_before_the_learned_policies_load_match_the_final_plan(
                                      .replace("\nname: ppo_local_heterogeneous\n", "\nname: cacc\n"))
     suite = dataclasses.replace(suites.SUITES["quick"], n_trucks=(4,))
     specs = [str(run), "cacc", "static_feedback"]
-    batched = ev.evaluate(specs, suite, output=tmp_path / "batched")
-    ev.evaluate(specs, suite, output=tmp_path / "sequential", batched=False)
+    batched = ev.evaluate(specs, suite, output=tmp_path / "batched", optimum=False)
+    ev.evaluate(specs, suite, output=tmp_path / "sequential", batched=False, optimum=False)
     assert list(batched.policies) == ["cacc", "cacc#2", "static_feedback"] and batched.suite.n_trucks == (4, 5)
     assert {r["n_trucks"] for r in batched.records} == {4, 5}
     assert _without_run_fields(tmp_path / "batched" / "metrics.json") == _without_run_fields(

@@ -157,7 +157,7 @@ def test_ego_mode_runs_mpc_followers() -> None:
 
 def test_bad_arguments_are_named_errors() -> None:
     for horizon in (0, -3, 2.5, True, "40", None):
-        with pytest.raises(ValueError, match="horizon must be an integer >= 1"):
+        with pytest.raises(ValueError, match="horizon must be an integer in 1\\.\\.1000"):
             make_baseline("mpc", dt=DT, horizon=horizon)
     assert make_baseline("mpc", dt=DT, horizon=np.int64(1)).horizon == 1
     with pytest.raises(ValueError, match="layout must be one of 'centralised', 'local', got 'ring'"):

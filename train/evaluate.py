@@ -31,6 +31,7 @@ beyond the analytic controllers (train/BEYOND_BASELINES.md).
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import functools
 import inspect
@@ -57,15 +58,22 @@ from platoon_gym.observation import N_FEATURES
 from platoon_gym.rollout import rollout
 from platoon_gym.schema import INPUT_FIELDS, SAMPLED_FIELDS
 from platoon_gym.train import report
+from platoon_gym.train.atomic import signals_deferred
 from platoon_gym.train.jobs import Job, Jobs
 from platoon_gym.train.policies import LearnedPolicy, load_policy
 from platoon_gym.train.report import json_safe
+from platoon_gym.train.references import OPTIMUM, add_costs, optimum_records
+from platoon_gym.train.report_folder import check_report_folder, prepare_report_folder
+from platoon_gym.train.run_folder import interrupt_on_signals, restore_signals
 from platoon_gym.train.suites import SUITES, Case, Suite, Sweep, case_env_kwargs, get_suite, suite_cases
 from platoon_gym.trajectory import PER_STEP_FIELDS, Trajectory
+from platoon_gym.wrappers import SafePolicy
 from platoon_gym.vector_env import env_config
 
 #: analytic baselines evaluated by default; pretrained runs found by :func:`default_policies` are added
-DEFAULT_BASELINES = ("cacc", "static_feedback", "acc")
+DEFAULT_BASELINES = ("cacc", "static_feedback", "acc", "mpc", "mpc:layout=local")
+#: a spec ``safe:SPEC`` is SPEC's policy behind the safety filter (platoon_gym.wrappers.SafePolicy)
+SAFE_PREFIX = "safe:"
 PRETRAINED_DIR = Path(__file__).resolve().parents[1] / "pretrained"
 
 
@@ -82,7 +90,7 @@ def default_policies(pretrained_dir: Path | str | None = PRETRAINED_DIR) -> list
             config = folder / "config.yaml"
             if (folder / "model.zip").is_file() and config.is_file():
                 if (yaml.safe_load(config.read_text()) or {}).get("setup") == "local":
-                    specs.append(str(folder))
+                    specs += [str(folder), SAFE_PREFIX + str(folder)]  # with and without the safety filter
     return specs
 
 
@@ -98,7 +106,10 @@ def load_policies(specs: Sequence[str], dt: float, trust: bool = False) -> dict[
     policies: dict[str, Any] = {}
     for spec in specs:
         try:
-            policy = load_policy(spec, dt=dt, trust=trust)
+            safe = str(spec).startswith(SAFE_PREFIX)
+            policy = load_policy(str(spec)[len(SAFE_PREFIX):] if safe else spec, dt=dt, trust=trust)
+            if safe:
+                policy = SafePolicy(policy, dt=dt)
         except Exception as exc:  # any failure to load is the spec's fault here: say which one
             from platoon_gym.baselines import BASELINE_NAMES
 
@@ -204,7 +215,12 @@ class EnvByEnv:
 
 
 def batch_runner(policy: Any) -> Any:
-    """The object whose batched ``predict`` equals ``policy``'s env by env (:class:`EnvByEnv` for a learned policy)."""
+    """The object whose batched ``predict`` equals ``policy``'s env by env (:class:`EnvByEnv` for a learned policy,
+    also behind the safety filter)."""
+    if isinstance(policy, SafePolicy) and isinstance(policy.policy, LearnedPolicy):
+        runner = copy.copy(policy)
+        runner.policy = EnvByEnv(policy.policy)
+        return runner
     return EnvByEnv(policy) if isinstance(policy, LearnedPolicy) else policy
 
 
@@ -407,23 +423,32 @@ def evaluate(
     command: str = "",
     trust_model_code: bool = False,
     batched: bool = True,
+    overwrite: bool = False,
+    optimum: bool = True,
 ) -> Evaluation:
     """Run the suite for every policy, write results.jsonl as it goes and the report at the end
     (also after Ctrl-C, flagged partial). ``on_episode(record)`` is called after each episode.
     ``trust_model_code``: also load model files that would run code (legacy pickles).
+    ``optimum``: also the clairvoyant optimum of every case, and each episode's cost relative to it
+    (:mod:`train.references`). ``overwrite``: replace the report in a non-empty ``output`` (:mod:`train.report_folder`; without it
+    such a folder is refused before anything runs).
     ``batched``: the cases and sweeps as batches, with the figures, the animations and the analytic
     baselines' sweeps in a second process meanwhile (:mod:`train.jobs`; the default), or one env per
     case and per frequency, one thing after another, as before batching (the same numbers, slower)."""
     suite_obj = get_suite(suite, seeds, n_trucks)
+    check_report_folder(output, overwrite)  # before any work: a refused folder costs nothing
     # the worker starts before any policy loads: it can then be forked (no torch in this process yet)
     with Jobs(processes=batched) as jobs:
-        return _evaluate(policies, suite, suite_obj, n_trucks, Path(output), gifs, progress, on_episode, command,
-                         batched, jobs, trust_model_code)
+        result = _evaluate(policies, suite, suite_obj, n_trucks, Path(output), gifs, progress, on_episode, command,
+                           batched, jobs, trust_model_code, overwrite, optimum)
+        jobs.close(terminate=result.partial)  # an interrupted run does not wait for the worker's current job
+    return result
 
 
 def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Suite, n_trucks: Sequence[int] | None,
               out: Path, gifs: bool, progress: bool, on_episode: Callable[[dict[str, Any]], None] | None,
-              command: str, batched: bool, jobs: Jobs, trust_model_code: bool) -> Evaluation:
+              command: str, batched: bool, jobs: Jobs, trust_model_code: bool, overwrite: bool,
+              optimum: bool) -> Evaluation:
     from tqdm import tqdm
 
     suite_name = suite if isinstance(suite, str) else "custom"
@@ -438,11 +463,12 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
             suite_obj = dataclasses.replace(suite_obj, n_trucks=tuple(sorted(set(suite_obj.n_trucks) | trained)))
     cases = suite_cases(suite_obj)
     plan = case_batches(cases, suite_obj.dt) if batched else None  # a bad case raises before anything is written
-    out.mkdir(parents=True, exist_ok=True)
+    prepare_report_folder(out, overwrite)  # only now: a run refused above leaves an earlier report as it was
     keep = set(suite_obj.figure_cases) | ({suite_obj.gif_case} if suite_obj.gif_case else set())
     result = Evaluation(suite_name, suite_obj, loaded, specs, [], {}, {}, len(cases), command=command)
     # suite order of the records (case-major, then policy), whatever order the batches finish in
-    position = {(name, case.id): i * len(loaded) + k for i, case in enumerate(cases) for k, name in enumerate(loaded)}
+    rows_of = [*loaded, OPTIMUM] if optimum else list(loaded)  # the optimum's row follows the policies'
+    position = {(name, case.id): i * len(rows_of) + k for i, case in enumerate(cases) for k, name in enumerate(rows_of)}
     runners = {name: batch_runner(policy) for name, policy in loaded.items()}
     sweeps: dict[tuple[str, str], tuple[Job, int]] = {}  # (sweep, policy) -> (job of its group, index in it)
     if batched:
@@ -464,7 +490,7 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
             result.pending["animations"] = animations
     n_sweep_runs = sum(len(s.omegas) for s in suite_obj.sweeps) * len(loaded)
     start = time.perf_counter()
-    bar = tqdm(total=len(cases) * len(loaded) + n_sweep_runs, disable=not progress, unit="run", dynamic_ncols=True)
+    bar = tqdm(total=len(cases) * len(rows_of) + n_sweep_runs, disable=not progress, unit="run", dynamic_ncols=True)
 
     def collect(sweep: Sweep, name: str, job: Job, index: int | None = None) -> None:
         """The sweep's response from its job (``index``: its place in the group's list) or its error."""
@@ -486,8 +512,9 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                     if case.id in suite_obj.figure_cases:  # drawn by the worker while the episodes go on
                         result.pending[("timeseries", record["policy"], case.id)] = report.submit_time_series(
                             jobs, out, record["policy"], case.id, traj)
-                result.records.append(record)
+                # the line first: an interrupt between the two must not leave a record without its line
                 lines[(record["policy"], record["case"])] = line = json.dumps(json_safe(record)) + "\n"
+                result.records.append(record)
                 log.write(line)
                 bar.update()
                 if on_episode is not None:
@@ -504,10 +531,13 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                             _batch_job, runner, name, batch, shared, suite_obj.dt, keep,
                             here=isinstance(loaded[name], LearnedPolicy))
                         batches[job] = (name, batch, shared)
+                    if optimum:  # one QP per case, in the worker beside the episodes
+                        batches[jobs.submit(optimum_records, batch, suite_obj.dt)] = (OPTIMUM, batch, shared)
                 for job in jobs.as_completed(list(batches)):
                     name, batch, shared = batches[job]
                     bar.set_description(f"{name} {len(batch)} cases of {shared['n_trucks']} trucks")
-                    for case, (record, traj) in zip(batch, job.result()):
+                    for case, outcome in zip(batch, job.result()):
+                        record, traj = outcome if name != OPTIMUM else (outcome, None)
                         done(record, traj, case)
                     log.flush()
                 bar.set_description("sweeps")
@@ -529,6 +559,8 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                             record, traj = error_record(case, name, exc), None
                         done(record, traj, case)
                         log.flush()
+                    if optimum:
+                        done(optimum_records([case], suite_obj.dt)[0], None, case)
                 for sweep in suite_obj.sweeps:
                     for name, policy in loaded.items():
                         bar.set_description(f"{name} sweep {sweep.name}")
@@ -550,7 +582,10 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                     collect(sweep, name, *sweeps[(sweep.name, name)])
     finally:
         bar.close()
-        _in_suite_order(result, position, lines, out / "results.jsonl")
+        with signals_deferred():  # an interrupt now (also the first) waits for the records to be complete
+            add_costs(result.records)
+            lines = {(r["policy"], r["case"]): json.dumps(json_safe(r)) + "\n" for r in result.records}
+            _in_suite_order(result, position, lines, out / "results.jsonl")
     result.wall_time = time.perf_counter() - start
     if progress:
         print("writing the report (tables, figures, animations) ...", file=sys.stderr)
@@ -664,6 +699,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", nargs="+", type=int, help="override the suite's seeds")
     parser.add_argument("--n-trucks", nargs="+", type=int, help="override the suite's platoon lengths")
     parser.add_argument("-o", "--output", default=None, help="report folder (default: reports/<suite>)")
+    parser.add_argument("--no-optimum", action="store_true",
+                        help="skip the clairvoyant optimum of each case (and the cost / optimum column)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the report in a non-empty output folder (removes only the report's own files)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animations")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--trust-model-code", action="store_true",
@@ -675,15 +714,23 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Iterable[str] | None = None) -> int:
     args = build_parser().parse_args(None if argv is None else list(argv))
     output = args.output or f"reports/{args.suite}"
+    command = "python -m platoon_gym.train.evaluate " + " ".join(sys.argv[1:] if argv is None else argv)
+    # SIGTERM, and SIGINT also where a background job inherited it ignored, stop the run like Ctrl-C
+    previous = interrupt_on_signals()
     try:
         result = evaluate(args.policies, args.suite, seeds=args.seeds, n_trucks=args.n_trucks, output=output,
                           gifs=not args.no_gif, progress=not args.no_progress and sys.stderr.isatty(),
-                          trust_model_code=args.trust_model_code,
-                          command="python -m platoon_gym.train.evaluate " + " ".join(sys.argv[1:] if argv is None else argv))
+                          trust_model_code=args.trust_model_code, overwrite=args.overwrite,
+                          optimum=not args.no_optimum, command=command)
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
+    except KeyboardInterrupt:  # before the first episode: nothing to report
+        print("interrupted before any episode finished; no report written", file=sys.stderr)
+        return 130
+    finally:
+        restore_signals(previous)
     failed = sum(r["status"] != "ok" for r in result.records)
-    print(f"{len(result.records)} episodes of {result.n_cases * len(result.policies)} in {result.wall_time:.0f} s"
+    print(f"{len(result.records)} episodes of {result.n_cases * len(report.report_names(result))} in {result.wall_time:.0f} s"
           f"{' (PARTIAL: interrupted)' if result.partial else ''}{f', {failed} failed' if failed else ''}; "
           f"report: {Path(output) / 'report.md'}")
     return 130 if result.partial else 0

@@ -83,6 +83,25 @@ def _call(fn: Callable[..., Any], args: tuple, kwargs: dict) -> tuple[bool, Any]
 
 def _worker_start() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops the run and writes the report
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the handler the parent may have set before the fork
+    _end_with_parent()
+
+
+def _end_with_parent() -> None:
+    """On Linux, have the kernel end the worker when its parent dies (a SIGKILL, or a SIGTERM the parent
+    does not handle): a forked worker holds its queue's pipes open itself, so it would never notice."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # no libc to ask: the worker then ends when its queue does
+        pass
+    if os.getppid() == 1:  # the parent died before the request: end now, as the kernel would have
+        os._exit(0)
 
 
 def _ready() -> bool:
@@ -172,8 +191,13 @@ class Jobs:
                 pending.remove(job)
                 yield job
 
-    def close(self) -> None:
+    def close(self, terminate: bool = False) -> None:
+        """Stop the worker after the job it is running, or (``terminate``: nobody needs that job any more,
+        e.g. after an interrupt) at once."""
         if self._pool is not None:
+            if terminate:
+                for process in list((getattr(self._pool, "_processes", None) or {}).values()):
+                    process.terminate()
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 

@@ -26,8 +26,12 @@ from platoon_gym.env import PlatoonEnv
 from platoon_gym.plotting import DPI, plot_metric_comparison, plot_string_gain, plot_time_series
 from platoon_gym.rollout import rollout
 from platoon_gym.tables import SUMMARY_COLUMNS, markdown_table
+from platoon_gym.train import atomic
+from platoon_gym.train.atomic import signals_deferred
 from platoon_gym.train.jobs import Job, Jobs
 from platoon_gym.train.policies import LearnedPolicy
+from platoon_gym.train.references import (COST_COLUMNS, OPTIMUM, SATURATED_LIMITS, cost_ratio_rows,
+                                          saturated_cost_ratios)
 from platoon_gym.train.safety import (SAFETY_COLUMNS, aggregate, findings, finished, group_tables, nanmean,
                                       safety_matrix, safety_rows)
 from platoon_gym.train.suites import LIMITS, ORDERINGS, SCENARIOS, TAU_RANGE, Case, case_env_kwargs, group_cases
@@ -40,6 +44,7 @@ EPISODE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("worst_ratio", "worst ratio"), ("string_stable", "string stable"), ("minimum_gap", "min gap [m]"),
     ("collided", "collision"), ("saturation_fraction_max", "saturated [%]"),
     ("control_effort_max", "effort RMS u [m/s^2]"), ("jerk_rms_max", "jerk RMS [m/s^3]"), ("return", "return"),
+    ("cost_over_optimum", "cost / optimum"), ("energy_saving_followers_mean", "energy saving"),
 )
 
 
@@ -61,7 +66,8 @@ def _save_png(figure: Any, path: Path) -> None:
     image = Image.frombuffer("RGBA", (width, height), figure.canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
     info = PngImagePlugin.PngInfo()
     info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
-    image.save(path, format="png", dpi=(DPI, DPI), pnginfo=info, **PNG_OPTIONS)
+    # atomic: a figure cut off by an interrupt must not be linked by the partial report
+    atomic.write_file(path, lambda tmp: image.save(tmp, format="png", dpi=(DPI, DPI), pnginfo=info, **PNG_OPTIONS))
 
 
 def json_safe(value: Any) -> Any:
@@ -137,6 +143,23 @@ def _comparison_table(rows: list[dict], policies: Sequence[str], axis: str, leve
     """policy -> {"v": value of its rows at each level of ``axis``}, for the policies that have rows."""
     return {p: {"v": [value([r for r in rows if r["policy"] == p and r[axis] == lv]) for lv in levels]}
             for p in policies if any(r["policy"] == p for r in rows)}
+
+
+def _cost_ratio_figure(path: Path, ratios: dict[str, list[float]], title: str) -> None:
+    """Box plot (whiskers at the extremes) of cost / optimum per policy, log scale, 1 marked."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(8.0, 4.0), layout="constrained")
+    FigureCanvasAgg(figure)
+    ax = figure.add_subplot()
+    ax.boxplot([ratios[name] for name in ratios], whis=(0, 100))
+    ax.set_xticks(np.arange(1, len(ratios) + 1), list(ratios), rotation=20, ha="right")
+    ax.set_yscale("log")
+    ax.axhline(1.0, color="k", linewidth=0.8, linestyle=":")
+    ax.set_ylabel("episode cost / optimum's (log)")
+    ax.set_title(title)
+    _save_png(figure, path)
 
 
 def _comparison_figure(path: Path, table: dict, axis: str, levels: Sequence[str], ylabel: str, title: str) -> None:
@@ -233,7 +256,7 @@ def _write_tables(evaluation: Any, out: Path) -> None:
     keys: list[str] = []
     for r in evaluation.records:
         keys += [k for k in r if k not in keys]
-    with open(out / "metrics.csv", "w", newline="") as f:
+    with atomic.open_text(out / "metrics.csv") as f:
         writer = csv.DictWriter(f, fieldnames=keys)
         writer.writeheader()
         for r in evaluation.records:
@@ -245,7 +268,7 @@ def _write_tables(evaluation: Any, out: Path) -> None:
             "scenarios": {name: spec.as_dict() for name, spec in SCENARIOS.items()}, "orderings": ORDERINGS,
             "limits": LIMITS, "groups": {label: ids for label, ids in _groups(evaluation)}, "nan": "null"}
     sweeps = {s: {p: r.to_dict() for p, r in by.items()} for s, by in evaluation.sweeps.items()}
-    with open(out / "metrics.json", "w") as f:
+    with atomic.open_text(out / "metrics.json") as f:
         json.dump(json_safe({"meta": meta, "episodes": evaluation.records, "string_gain": sweeps}), f, indent=1)
 
 
@@ -296,7 +319,7 @@ def _input_growth(rows: list[dict]) -> float:
 
 def _figures(ev: Any, out: Path, rows: list[dict], jobs: Jobs) -> tuple[list[tuple[str, str]], list[Job]]:
     """(title, file) of every figure, in report order, and the jobs that draw them."""
-    suite, names, figures, queued = ev.suite, list(ev.policies), [], []
+    suite, names, figures, queued = ev.suite, report_names(ev), [], []
     for (name, case_id), traj in ev.trajectories.items():
         if case_id in suite.figure_cases:
             file = time_series_file(name, case_id)
@@ -315,6 +338,11 @@ def _figures(ev: Any, out: Path, rows: list[dict], jobs: Jobs) -> tuple[list[tup
         if table:
             queued.append(jobs.submit(_comparison_figure, out / "figures" / file, table, axis, levels, ylabel, title))
             figures.append((title, file))
+    ratios = saturated_cost_ratios(ev.records, [n for n in names if n != OPTIMUM])
+    if ratios:
+        title = "cost / optimum over the collision-free saturated episodes"
+        queued.append(jobs.submit(_cost_ratio_figure, out / "figures" / "cost_over_optimum.png", ratios, title))
+        figures.append((title, "cost_over_optimum.png"))
     for sweep, responses in ev.sweeps.items():
         fine = _fine_omegas(responses)
         for quantity in ("a", "u"):
@@ -337,15 +365,21 @@ def _animations(ev: Any, out: Path, jobs: Jobs) -> list[tuple[str, str]]:
             except Exception as exc:  # a policy that cannot drive the animated case
                 ev.errors.append(f"{name}, animation: {type(exc).__name__}: {exc}")
                 continue
-            (out / "gifs" / f"{name}.gif").write_bytes(data)
+            atomic.write_file(out / "gifs" / f"{name}.gif", lambda tmp, data=data: tmp.write_bytes(data))
             animations.append((name, f"{name}.gif"))
     except KeyboardInterrupt:  # still write report.md
         ev.errors.append("animations: interrupted")
     return animations
 
 
+def report_names(ev: Any) -> list[str]:
+    """The rows of the report's tables: the policies, then the optimum where the run computed it."""
+    names = list(ev.policies)
+    return names + [OPTIMUM] if any(r["policy"] == OPTIMUM for r in ev.records) else names
+
+
 def _header(ev: Any) -> list[str]:
-    suite, done, total = ev.suite, len(ev.records), ev.n_cases * len(ev.policies)
+    suite, done, total = ev.suite, len(ev.records), ev.n_cases * len(report_names(ev))
     lines = ["# Platoon evaluation report", ""]
     if ev.partial:
         lines += [f"**PARTIAL REPORT: the run was interrupted after {done} of {total} episodes"
@@ -402,14 +436,23 @@ def write_report(evaluation: Any, out: Path | str, gifs: bool = True, jobs: Jobs
     out = Path(out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     ev, suite = evaluation, evaluation.suite
-    names = list(ev.policies)
+    names = report_names(ev)
     rows = safety_rows(ev.records, names, suite.orderings, suite.limits)
     figures, drawing = _figures(ev, out, rows, jobs)  # queued first: the worker draws while the tables are written
-    _write_tables(ev, out)
-    animations = _animations(ev, out, jobs) if gifs and suite.gif_case and not ev.partial else []
-    jobs.wait(drawing)
-    for job in drawing:
-        job.result()  # a figure that failed fails the report, as when drawn here
+    try:
+        with signals_deferred():  # a second of writing: a Ctrl-C now lands after it, on the figures
+            _write_tables(ev, out)
+        animations = _animations(ev, out, jobs) if gifs and suite.gif_case and not ev.partial else []
+        jobs.wait(drawing)
+        for job in drawing:
+            job.result()  # a figure that failed fails the report, as when drawn here
+    except KeyboardInterrupt:  # the report is still written, with the figures finished so far
+        ev.partial = True
+        ev.errors.append("report: interrupted while drawing the figures; the ones finished are kept")
+        figures = [(title, file) for title, file in figures if (out / "figures" / file).is_file()]
+        animations = []
+        with signals_deferred():
+            _write_tables(ev, out)  # again: metrics.json now says partial
     written = {name: out / name for name in ("report.md", "metrics.csv", "metrics.json")}
     written.update({file: out / "figures" / file for _, file in figures})
     written.update({file: out / "gifs" / file for _, file in animations})
@@ -436,6 +479,13 @@ def write_report(evaluation: Any, out: Path | str, gifs: bool = True, jobs: Jobs
     lines += [markdown_table(summary, [(k, t.replace("|", "\\|")) for k, t in SUMMARY_COLUMNS]), "",
               "(string stable: every episode; collision: any episode; min gap and return: the smallest; everything "
               "else: the largest.)", ""]
+    if any(r["policy"] == OPTIMUM for r in ev.records):
+        lines += ["## Against the clairvoyant optimum (saturating limits)", "",
+                  "The optimum knows the leader's whole trajectory in advance and solves one QP over the episode "
+                  "(platoon_gym/optimum.py): no causal controller can do better. Cost: the env's reward without "
+                  "its collision term, summed and negated; a colliding episode ends early, so it is not compared "
+                  "(train/references.py). Cases with limits " + ", ".join(SATURATED_LIMITS) + ".", "",
+                  markdown_table(cost_ratio_rows(ev.records, [n for n in names if n != OPTIMUM]), COST_COLUMNS), ""]
     if ev.sweeps:
         lines += _sweep_section(ev)
     lines += ["## Figures", ""] + [f"![{title}](figures/{file})" for title, file in figures] + [""]
@@ -447,5 +497,6 @@ def write_report(evaluation: Any, out: Path | str, gifs: bool = True, jobs: Jobs
         if mine:
             lines += [f"<details><summary>{name}: {len(mine)} episodes</summary>", "",
                       markdown_table(mine, EPISODE_COLUMNS), "", "</details>", ""]
-    (out / "report.md").write_text("\n".join(lines))
+    with signals_deferred():
+        atomic.write_text(out / "report.md", "\n".join(lines))
     return written
