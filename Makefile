@@ -1,17 +1,27 @@
 VENV ?= .venv
+# RLlib's own environment: ray[rllib] pins gymnasium==1.2.2 (pyproject.toml, the rllib extra)
+RLLIB_VENV ?= .venv-rllib
 PYTHON ?= python3
 # The CPU build of torch, installed before stable-baselines3 so pip never resolves
 # a multi-GB CUDA build; override elsewhere, e.g. `make test TORCH=torch`.
 TORCH ?= torch==2.13.0
 PY := $(VENV)/bin/python
+RLLIB_PY := $(RLLIB_VENV)/bin/python
 
-.PHONY: run simulate test bench clean
+.PHONY: run simulate test test-rllib bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "$(TORCH)"
-	$(PY) -m pip install --quiet -e ".[train,test,pettingzoo,mpc]"
+	$(PY) -m pip install --quiet -e ".[train,test,pettingzoo,mpc,ray]"
+	touch $@
+
+$(RLLIB_VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(RLLIB_VENV)
+	$(RLLIB_PY) -m pip install --quiet --upgrade pip
+	$(RLLIB_PY) -m pip install --quiet "$(TORCH)"
+	$(RLLIB_PY) -m pip install --quiet -e ".[rllib,train,test,pettingzoo,mpc]"
 	touch $@
 
 # The main job on built-in defaults: the full evaluation report (baselines and
@@ -28,5 +38,10 @@ bench: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
+# The whole suite again with RLlib installed, on the gymnasium it pins (1.2.2): the RLlib
+# tests, and every other test on that gymnasium too
+test-rllib: $(RLLIB_VENV)/.installed
+	$(RLLIB_PY) -m pytest -q
+
 clean:
-	rm -rf $(VENV) simulate-output reports
+	rm -rf $(VENV) $(RLLIB_VENV) simulate-output reports

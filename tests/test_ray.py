@@ -162,9 +162,10 @@ def test_a_sweep_interrupted_by_sigint_resumes_without_redoing_finished_trials(t
     space = write_space(tmp_path, {**TINY_SPACE, "seed": {"grid": [0, 1, 2, 3]}})
     experiment = tmp_path / "sweeps" / "four"
     start = [*TUNE, "--search-space", str(space), "-n", "4096", "--eval-freq", "512", "--eval-episodes", "1",
-             "-f", str(tmp_path / "sweeps"), "--name", "four", "--num-cpus", "2", "--max-concurrent", "2", "-v", "0"]
+             "-f", str(tmp_path / "sweeps"), "--name", "four", "--num-cpus", "2", "--max-concurrent", "1", "-v", "0"]
     sweep = subprocess.Popen(start, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 300
+    # one trial at a time: the second is early in its run when it has written its first checkpoint
     try:  # interrupt once a trial has finished and another is mid-run with a checkpoint to resume from
         while time.monotonic() < deadline and sweep.poll() is None:
             statuses = run_statuses(experiment)
