@@ -67,6 +67,9 @@ def write_space(folder: Path, space: dict) -> Path:
     ({"gamma": {"uniform": [0.9, 1.5]}}, "gamma = 1.5: "),
     ({"policy_kwargs.net_arch": {"choice": [[64], "wide"]}}, "policy_kwargs.net_arch = 'wide'"),
     ({"policy_kwargs.net_arc": [8]}, "unknown key policy_kwargs.net_arc"),
+    # a misspelt distribution on a mapping hyperparameter is a typo, not a mapping constant
+    ({"policy_kwargs.net_arch": {"choise": [[8], [16]]}}, "unknown distribution 'choise' (did you mean 'choice'?)"),
+    ({"normalize": {"gird": [{"norm_obs": True}]}}, "unknown distribution 'gird' (did you mean 'grid'?)"),
     ({"seed.x": [1]}, "a dotted key sets one entry"),
     ({"seed": {"grid": [0, -1]}}, "seed must be an integer"),
     ({"n_timesteps": {"choice": [1000, 2000]}}, "n_timesteps cannot be searched"),
@@ -87,7 +90,8 @@ def test_search_space_yaml_aliases_are_refused(tmp_path):
 
 def test_a_valid_search_space_reads_as_written(tmp_path):
     space = {"learning_rate": {"loguniform": [1e-4, 1e-3]}, "n_steps": {"choice": [256, 512]},
-             "normalize": {"norm_obs": False}, "seed": {"grid": [0, 1, 2]}, "policy_kwargs.net_arch": [8]}
+             "normalize": {"norm_obs": False}, "seed": {"grid": [0, 1, 2]}, "policy_kwargs.net_arch": [8],
+             "env_kwargs.randomize": {"tau": [0.4, 1.0]}}  # one-key mapping constants, on a plain and a dotted key
     assert read_search_space(write_space(tmp_path, space), "ppo", EGO) == space
 
 

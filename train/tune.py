@@ -4,8 +4,9 @@
     platoon-tune --search-space space.yml --num-samples 8 --asha --ray-address HEAD:6379 -f /shared/sweeps
     platoon-tune --resume sweeps/ppo_HeterogeneousEgo-v0_1      # after Ctrl-C, a crash or a lost node
 
-The search space is a YAML mapping of hyperparameter keys (those of
-train/hyperparams/<algo>.yml, validated like them) to a value or a distribution::
+The search space (:mod:`platoon_gym.train.search_space`) is a YAML mapping of
+hyperparameter keys (those of train/hyperparams/<algo>.yml, validated like
+them) to a value or a distribution::
 
     learning_rate: {loguniform: [1.0e-4, 1.0e-3]}
     n_steps: {choice: [256, 512]}
@@ -47,8 +48,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import difflib
-import math
 import sys
 import threading
 from pathlib import Path
@@ -56,131 +55,23 @@ from typing import Any, Mapping, Sequence
 
 import platoon_gym  # noqa: F401  (registers the ids)
 from platoon_gym.train.cli import check_env_id, parse_env_kwargs
-from platoon_gym.train.hyperparameters import HyperparameterError, check_algo, resolve_hyperparams
+from platoon_gym.train.hyperparameters import check_algo, resolve_hyperparams
 from platoon_gym.train.ray_cluster import MissingExtraError, RayAddressError, connect, import_ray
 from platoon_gym.train.run_folder import EVAL_FIELDS, plain, read_eval_rows, truncate_eval_rows, write_config
-from platoon_gym.train.safe_yaml import read_yaml, read_yaml_mapping
+from platoon_gym.train.safe_yaml import read_yaml_mapping
+from platoon_gym.train.search_space import DISTRIBUTIONS, SearchSpaceError, distribution, overrides_of, read_search_space
 
-__all__ = ["DISTRIBUTIONS", "SearchSpaceError", "read_search_space", "resume", "run_trial", "sweep"]
+__all__ = ["SearchSpaceError", "read_search_space", "resume", "run_trial", "sweep"]
 
 #: the experiment's settings, written at its start and read back by --resume
 SETTINGS_FILE = "platoon_tune.yaml"
 SUMMARY_FILE = "summary.csv"
 METRIC, MODE = "mean_return", "max"
-#: the hyperparameters whose value is a mapping: a one-key mapping that is not a distribution is their constant
-MAPPING_KEYS = ("policy_kwargs", "normalize", "policy_io", "scenario_randomization", "env_kwargs")
-#: the mapping hyperparameters a dotted key (``policy_kwargs.net_arch``) may set one entry of
-DOTTED_PARENTS = ("policy_kwargs", "normalize", "policy_io", "env_kwargs")
 #: seconds between two reads of a running trial's evaluations.csv
 POLL_S = 1.0
 TRIAL_PREFIX = "trial_"
 #: seconds a stopped trial waits for its training thread to save its last checkpoint
 STOP_WAIT_S = 120.0
-
-
-class SearchSpaceError(HyperparameterError):
-    """A malformed search space, or one with a key or value train would refuse."""
-
-
-def _numbers(name: str, args: Any, where: str) -> tuple[float, float]:
-    if not (isinstance(args, list) and len(args) == 2 and all(isinstance(a, (int, float)) and not isinstance(a, bool)
-                                                               and math.isfinite(a) for a in args)):
-        raise SearchSpaceError(f"{where}: {name} takes [low, high], two finite numbers, got {args!r}")
-    if not args[0] < args[1]:
-        raise SearchSpaceError(f"{where}: {name} needs low < high, got {args!r}")
-    if name == "loguniform" and args[0] <= 0:
-        raise SearchSpaceError(f"{where}: loguniform needs low > 0, got {args!r}")
-    if name == "randint" and not all(isinstance(a, int) for a in args):
-        raise SearchSpaceError(f"{where}: randint takes [low, high) as integers, got {args!r}")
-    return args[0], args[1]
-
-
-def _options(name: str, args: Any, where: str) -> list[Any]:
-    if not isinstance(args, list) or not args:
-        raise SearchSpaceError(f"{where}: {name} takes a non-empty list of values, got {args!r}")
-    return args
-
-
-#: name -> (the values to validate, the Tune object): a continuous range is checked at its ends
-DISTRIBUTIONS = {
-    "uniform": (lambda a, w: list(_numbers("uniform", a, w)), lambda tune, a: tune.uniform(*a)),
-    "loguniform": (lambda a, w: list(_numbers("loguniform", a, w)), lambda tune, a: tune.loguniform(*a)),
-    "randint": (lambda a, w: [a[0], a[1] - 1] if _numbers("randint", a, w) else [], lambda tune, a: tune.randint(*a)),
-    "choice": (lambda a, w: _options("choice", a, w), lambda tune, a: tune.choice(a)),
-    "grid": (lambda a, w: _options("grid", a, w), lambda tune, a: tune.grid_search(a)),
-}
-
-
-def _distribution(key: str, value: Any, where: str) -> tuple[str, Any] | None:
-    """(name, arguments) when ``value`` is a distribution, None when it is a constant."""
-    if not (isinstance(value, dict) and len(value) == 1):
-        return None
-    (name, args), = value.items()
-    if name in DISTRIBUTIONS:
-        return name, args
-    if key.split(".")[0] in MAPPING_KEYS and "." not in key:
-        return None  # e.g. normalize: {norm_obs: false}
-    close = difflib.get_close_matches(str(name), DISTRIBUTIONS, n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    raise SearchSpaceError(f"{where}: {key}: unknown distribution {name!r}{hint}; known: {', '.join(DISTRIBUTIONS)}")
-
-
-def overrides_of(sample: Mapping[str, Any], defaults: Mapping[str, Any]) -> tuple[dict[str, Any], int | None]:
-    """(hyperparameter overrides, seed or None) of one trial's drawn values; a dotted key
-    sets one entry of its mapping, the rest of which comes from ``defaults``."""
-    overrides: dict[str, Any] = {}
-    for key, value in sample.items():
-        if key == "seed":
-            continue
-        parent, dot, child = key.partition(".")
-        if dot:
-            base = overrides.get(parent, defaults.get(parent)) or {}
-            overrides[parent] = {**base, child: value}
-        else:
-            overrides[key] = value
-    return overrides, sample.get("seed")
-
-
-def read_search_space(path: str | Path | Mapping[str, Any], algo: str, env_id: str,
-                      hyperparams_file: str | Path | None = None) -> dict[str, Any]:
-    """The search space of a YAML file (or an already read mapping), validated: every
-    key a hyperparameter of ``algo`` (or ``seed``, or ``PARENT.KEY``), every
-    distribution known, and every value a trial can draw accepted by
-    :func:`~platoon_gym.train.hyperparameters.resolve_hyperparams` over the file's
-    entry for ``env_id``. Returns the mapping as read."""
-    where = str(path) if not isinstance(path, Mapping) else "search space"
-    try:
-        space = read_yaml(path) if not isinstance(path, Mapping) else dict(path)
-    except ValueError as exc:
-        raise SearchSpaceError(str(exc)) from None
-    if not isinstance(space, dict) or not space:
-        raise SearchSpaceError(f"{where}: expected a non-empty mapping of hyperparameter -> value or distribution, "
-                               f"got {space!r}")
-    conf = Path(hyperparams_file) if hyperparams_file is not None else None
-    defaults, _ = resolve_hyperparams(check_algo(algo), env_id, conf)
-    for key, value in space.items():
-        if not isinstance(key, str):
-            raise SearchSpaceError(f"{where}: keys must be hyperparameter names, got {key!r}")
-        if key == "n_timesteps":
-            raise SearchSpaceError(f"{where}: n_timesteps cannot be searched: trials are compared at equal steps; "
-                                   "give the budget with -n")
-        parent, dot, child = key.partition(".")
-        if dot and (parent not in DOTTED_PARENTS or not child or "." in child):
-            raise SearchSpaceError(f"{where}: {key}: a dotted key sets one entry of one of "
-                                   f"{', '.join(DOTTED_PARENTS)} (e.g. policy_kwargs.net_arch)")
-        spec = _distribution(key, value, where)
-        candidates = DISTRIBUTIONS[spec[0]][0](spec[1], f"{where}: {key}") if spec else [value]
-        for candidate in candidates:
-            overrides, seed = overrides_of({key: candidate}, defaults)
-            if key == "seed":
-                if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
-                    raise SearchSpaceError(f"{where}: seed must be an integer in 0..2**32-1, got {seed!r}")
-                continue
-            try:
-                resolve_hyperparams(algo, env_id, conf, overrides)
-            except HyperparameterError as exc:
-                raise SearchSpaceError(f"{where}: {key} = {candidate!r}: {exc}") from None
-    return space
 
 
 def _tune() -> Any:
@@ -192,7 +83,7 @@ def param_space(space: Mapping[str, Any]) -> dict[str, Any]:
     tune = _tune()
     out = {}
     for key, value in space.items():
-        spec = _distribution(key, value, "search space")
+        spec = distribution(key, value, "search space")
         out[key] = DISTRIBUTIONS[spec[0]][1](tune, spec[1]) if spec else value
     return out
 
