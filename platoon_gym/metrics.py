@@ -397,10 +397,20 @@ def episode_metrics(traj: Trajectory, tolerance: float = 1e-3, noise_floors: Map
         "jerk_rms_max": float(np.max(jerk[1:], initial=0.0)), "jerk_rms": _floats(jerk),
         "return": float(np.sum(np.asarray(traj.reward, dtype=float))),
     })
-    fuel, saving = fuel_litres_per_100km(traj, energy_model), energy_saving(traj, energy_model)
-    out.update({
-        "energy_kJ": _floats(tractive_energy(traj, energy_model) / 1e3),
-        "fuel_l_per_100km": _floats(fuel), "fuel_l_per_100km_mean": _mean_defined(fuel),
-        "energy_saving": _floats(saving), "energy_saving_followers_mean": _mean_defined(saving[1:]),
-    })
+    out.update(energy_record(energy_arrays(traj, energy_model)))
     return out
+
+
+def energy_arrays(traj: Trajectory, energy_model: EnergyModel = DEFAULT_MODEL) -> dict[str, np.ndarray]:
+    """The per-truck energy values of :func:`episode_metrics`, (..., m), for one episode or a batch."""
+    return {"energy_kJ": tractive_energy(traj, energy_model) / 1e3,
+            "fuel_l_per_100km": fuel_litres_per_100km(traj, energy_model),
+            "energy_saving": energy_saving(traj, energy_model)}
+
+
+def energy_record(arrays: Mapping[str, np.ndarray], row: int | tuple[()] = ()) -> dict[str, float | list[float]]:
+    """:func:`episode_metrics`' energy keys from :func:`energy_arrays` (of one ``row`` of a batch)."""
+    fuel, saving = arrays["fuel_l_per_100km"][row], arrays["energy_saving"][row]
+    return {"energy_kJ": _floats(arrays["energy_kJ"][row]),
+            "fuel_l_per_100km": _floats(fuel), "fuel_l_per_100km_mean": _mean_defined(fuel),
+            "energy_saving": _floats(saving), "energy_saving_followers_mean": _mean_defined(saving[1:])}
