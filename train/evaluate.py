@@ -23,6 +23,10 @@ the learned policies load, and the figures, each queued once its data is there;
 this process runs the learned policies' batches and takes back whatever the
 worker has not begun when it is free.
 
+``--ray`` runs each policy's batch of each case group, and its sweeps, as a Ray
+task (:mod:`train.ray_jobs`), on a local Ray instance or, with ``--ray-address``,
+on a cluster; the report is the same, number for number.
+
 The suites (scenarios, orderings, limits, lengths, seeds, sweeps) are data in
 :mod:`train.suites`; ``--suite beyond`` runs the neighbourhood of the case
 beyond the analytic controllers (train/BEYOND_BASELINES.md).
@@ -31,6 +35,7 @@ beyond the analytic controllers (train/BEYOND_BASELINES.md).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import inspect
@@ -59,6 +64,8 @@ from platoon_gym.schema import INPUT_FIELDS, SAMPLED_FIELDS
 from platoon_gym.train import report
 from platoon_gym.train.jobs import Job, Jobs
 from platoon_gym.train.policies import LearnedPolicy, load_policy
+from platoon_gym.train.ray_cluster import MissingExtraError, RayAddressError
+from platoon_gym.train.ray_jobs import RayJobs
 from platoon_gym.train.report import json_safe
 from platoon_gym.train.suites import SUITES, Case, Suite, Sweep, case_env_kwargs, get_suite, suite_cases
 from platoon_gym.trajectory import PER_STEP_FIELDS, Trajectory
@@ -407,30 +414,50 @@ def evaluate(
     command: str = "",
     trust_model_code: bool = False,
     batched: bool = True,
+    ray: bool = False,
+    ray_address: str | None = None,
+    ray_num_cpus: int | None = None,
 ) -> Evaluation:
     """Run the suite for every policy, write results.jsonl as it goes and the report at the end
     (also after Ctrl-C, flagged partial). ``on_episode(record)`` is called after each episode.
     ``trust_model_code``: also load model files that would run code (legacy pickles).
     ``batched``: the cases and sweeps as batches, with the figures, the animations and the analytic
     baselines' sweeps in a second process meanwhile (:mod:`train.jobs`; the default), or one env per
-    case and per frequency, one thing after another, as before batching (the same numbers, slower)."""
+    case and per frequency, one thing after another, as before batching (the same numbers, slower).
+    ``ray`` (implied by ``ray_address``): each policy's batch of each case group, and its sweeps, as a Ray
+    task (:mod:`train.ray_jobs`) on a local Ray instance of ``ray_num_cpus`` CPUs (default: all), or on the
+    cluster at ``ray_address`` (``HOST:PORT``, ``ray://HOST:PORT``, ``auto``; an unreachable one is a
+    :class:`~platoon_gym.train.ray_cluster.RayAddressError` within 30 s); the figures and animations stay in
+    this machine's worker process. The same numbers as without Ray; an initialised Ray is used as it is."""
+    ray = ray or ray_address is not None
+    if ray and not batched:
+        raise ValueError("ray: the Ray tasks run the batches; batched=False (one env per case, here) cannot use Ray")
+    if ray_num_cpus is not None and not ray:
+        raise ValueError("ray_num_cpus is the CPUs of a local Ray instance: give it with ray=True")
+    if ray_num_cpus is not None and (isinstance(ray_num_cpus, bool) or not isinstance(ray_num_cpus, int)
+                                     or ray_num_cpus < 1):
+        raise ValueError(f"ray_num_cpus must be an integer >= 1, got {ray_num_cpus!r}")
     suite_obj = get_suite(suite, seeds, n_trucks)
     # the worker starts before any policy loads: it can then be forked (no torch in this process yet)
     with Jobs(processes=batched) as jobs:
-        return _evaluate(policies, suite, suite_obj, n_trucks, Path(output), gifs, progress, on_episode, command,
-                         batched, jobs, trust_model_code)
+        tasks = RayJobs(ray_address, num_cpus=ray_num_cpus) if ray else contextlib.nullcontext(jobs)
+        with tasks as tasks:
+            return _evaluate(policies, suite, suite_obj, n_trucks, Path(output), gifs, progress, on_episode,
+                             command, batched, jobs, tasks, trust_model_code)
 
 
 def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Suite, n_trucks: Sequence[int] | None,
               out: Path, gifs: bool, progress: bool, on_episode: Callable[[dict[str, Any]], None] | None,
-              command: str, batched: bool, jobs: Jobs, trust_model_code: bool) -> Evaluation:
+              command: str, batched: bool, jobs: Jobs, tasks: Jobs | RayJobs, trust_model_code: bool) -> Evaluation:
+    """The run of :func:`evaluate`: the episodes' batches and the sweeps go to ``tasks`` (``jobs``, or the Ray
+    tasks), the figures and animations to ``jobs``."""
     from tqdm import tqdm
 
     suite_name = suite if isinstance(suite, str) else "custom"
     specs = list(policies) if policies is not None else default_policies()
     # the baselines' batches, animations and sweeps go to the worker before a learned policy loads (seconds of
     # torch), so that it runs them meanwhile
-    early, early_batches = _queue_baselines_early(jobs, specs, suite_obj, gifs) if batched else ({}, {})
+    early, early_batches = _queue_baselines_early(jobs, tasks, specs, suite_obj, gifs) if batched else ({}, {})
     loaded = load_policies(specs, suite_obj.dt, trust=trust_model_code)
     if n_trucks is None:  # evaluate learned policies on their trained length too
         trained = {int(n) for p in loaded.values() if (n := (getattr(p, "config", None) or {}).get("n_trucks"))}
@@ -454,7 +481,7 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
         for i, (name, policy) in enumerate(loaded.items()):
             queued = early.get(i)
             if queued is None or queued["name"] != name:
-                queued = _queue_policy(jobs, name, runners[name], suite_obj, gifs,
+                queued = _queue_policy(jobs, tasks, name, runners[name], suite_obj, gifs,
                                        here=isinstance(policy, LearnedPolicy))
             if "animation" in queued:
                 animations[name] = queued["animation"]
@@ -500,11 +527,11 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                 for shared, rows in plan:
                     batch = [cases[i] for i in rows]
                     for k, (name, runner) in enumerate(runners.items()):
-                        job = early_batches.get((k, name, tuple(case.id for case in batch))) or jobs.submit(
+                        job = early_batches.get((k, name, tuple(case.id for case in batch))) or tasks.submit(
                             _batch_job, runner, name, batch, shared, suite_obj.dt, keep,
                             here=isinstance(loaded[name], LearnedPolicy))
                         batches[job] = (name, batch, shared)
-                for job in jobs.as_completed(list(batches)):
+                for job in tasks.as_completed(list(batches)):
                     name, batch, shared = batches[job]
                     bar.set_description(f"{name} {len(batch)} cases of {shared['n_trucks']} trucks")
                     for case, (record, traj) in zip(batch, job.result()):
@@ -512,7 +539,7 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                     log.flush()
                 bar.set_description("sweeps")
                 # the learned policies' here, and any the worker has not begun
-                jobs.wait(list(dict.fromkeys(job for job, _ in sweeps.values())))
+                tasks.wait(list(dict.fromkeys(job for job, _ in sweeps.values())))
                 for sweep in suite_obj.sweeps:
                     for name in loaded:
                         collect(sweep, name, *sweeps[(sweep.name, name)])
@@ -559,22 +586,23 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
     return result
 
 
-def _queue_policy(jobs: Jobs, name: str, runner: Any, suite: Suite, gifs: bool, here: bool) -> dict[str, Any]:
-    """Queue one policy's animation (if the suite has one and gifs are wanted) and its sweeps, one job per
-    sweep group: {"name": name, "animation": job, "sweeps": [job per group]}."""
+def _queue_policy(jobs: Jobs, tasks: Jobs | RayJobs, name: str, runner: Any, suite: Suite, gifs: bool,
+                  here: bool) -> dict[str, Any]:
+    """Queue one policy's animation (if the suite has one and gifs are wanted; to ``jobs``) and its sweeps, one
+    job per sweep group (to ``tasks``): {"name": name, "animation": job, "sweeps": [job per group]}."""
     queued: dict[str, Any] = {"name": name, "sweeps": []}
     if gifs and suite.gif_case:
         queued["animation"] = report.submit_animations(jobs, suite, {name: runner}, here=here)[name]
     for group in sweep_groups(suite.sweeps):
         first = group[0]
-        queued["sweeps"].append(jobs.submit(
+        queued["sweeps"].append(tasks.submit(
             _sweep_group, [dict(sweep.env) for sweep in group], runner, first.omegas, amplitude=first.amplitude,
             dt=suite.dt, settle_time=first.settle_time, n_periods=first.n_periods,
             max_settle_time=first.max_settle_time, label=name, here=here))
     return queued
 
 
-def _queue_baselines_early(jobs: Jobs, specs: Sequence[str], suite: Suite,
+def _queue_baselines_early(jobs: Jobs, tasks: Jobs | RayJobs, specs: Sequence[str], suite: Suite,
                            gifs: bool) -> tuple[dict[int, dict[str, Any]], dict[tuple, Job]]:
     """Queue for the worker what the analytic baselines among ``specs`` will run (they load at once), before
     the learned policies load: their batches of the suite's cases, then their animations and sweeps. Returns
@@ -608,9 +636,10 @@ def _queue_baselines_early(jobs: Jobs, specs: Sequence[str], suite: Suite,
     for shared, rows in plan:  # batches first: the figures of their kept episodes wait for them
         batch = [cases[i] for i in rows]
         for i, (name, policy) in baselines.items():
-            batches[(i, name, tuple(case.id for case in batch))] = jobs.submit(
+            batches[(i, name, tuple(case.id for case in batch))] = tasks.submit(
                 _batch_job, policy, name, batch, shared, suite.dt, keep)
-    queued = {i: _queue_policy(jobs, name, policy, suite, gifs, here=False) for i, (name, policy) in baselines.items()}
+    queued = {i: _queue_policy(jobs, tasks, name, policy, suite, gifs, here=False)
+              for i, (name, policy) in baselines.items()}
     return queued, batches
 
 
@@ -669,6 +698,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--trust-model-code", action="store_true",
                         help="also load model files that run code when loaded (a bare SB3 zip, a vecnormalize.pkl): "
                              "only for files whose origin you trust")
+    parser.add_argument("--ray", action="store_true",
+                        help="each policy's batch of each case group, and its sweeps, as a Ray task (needs the ray "
+                             "extra); on a new local Ray instance unless --ray-address is given; the same numbers")
+    parser.add_argument("--ray-address", default=None, metavar="HOST:PORT",
+                        help="run the tasks on the Ray cluster there (HOST:PORT, ray://HOST:PORT or auto; implies --ray)")
+    parser.add_argument("--ray-num-cpus", type=int, default=None, metavar="N",
+                        help="CPUs of the local Ray instance, so tasks at once (default: all)")
     return parser
 
 
@@ -678,9 +714,10 @@ def main(argv: Iterable[str] | None = None) -> int:
     try:
         result = evaluate(args.policies, args.suite, seeds=args.seeds, n_trucks=args.n_trucks, output=output,
                           gifs=not args.no_gif, progress=not args.no_progress and sys.stderr.isatty(),
-                          trust_model_code=args.trust_model_code,
+                          trust_model_code=args.trust_model_code, ray=args.ray, ray_address=args.ray_address,
+                          ray_num_cpus=args.ray_num_cpus,
                           command="python -m platoon_gym.train.evaluate " + " ".join(sys.argv[1:] if argv is None else argv))
-    except ValueError as exc:
+    except (ValueError, RayAddressError, MissingExtraError) as exc:
         raise SystemExit(f"error: {exc}") from None
     failed = sum(r["status"] != "ok" for r in result.records)
     print(f"{len(result.records)} episodes of {result.n_cases * len(result.policies)} in {result.wall_time:.0f} s"
