@@ -46,16 +46,18 @@ def local_ray():
 def test_the_ray_report_is_the_local_report_number_for_number(tmp_path, local_ray):
     policies = ["cacc", "acc", str(LOCAL), str(CENTRALISED)]
     # 4 and 6 trucks: two case groups, so tasks of unequal lengths, and a length the centralised policy cannot drive
-    local = evaluate(policies, "quick", n_trucks=[4, 6], output=tmp_path / "local", gifs=False)
-    remote = evaluate(policies, "quick", n_trucks=[4, 6], output=tmp_path / "ray", gifs=False, ray=True)
+    local = evaluate(policies, "quick", n_trucks=[4, 6], output=tmp_path / "local")
+    remote = evaluate(policies, "quick", n_trucks=[4, 6], output=tmp_path / "ray", ray=True)
     assert len(remote.records) == len(local.records) == local.n_cases * len(policies)
     statuses = {record["status"] for record in remote.records}
     assert statuses == {"ok", "error"}, statuses  # the centralised policy's other lengths: error records
     assert remote.sweeps.keys() == local.sweeps.keys() and remote.errors == local.errors
     for name in ("metrics.csv", "results.jsonl"):
         assert (tmp_path / "ray" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
-    figures = sorted(p.name for p in (tmp_path / "local" / "figures").iterdir())
-    assert figures and figures == sorted(p.name for p in (tmp_path / "ray" / "figures").iterdir())
+    # the figures and animations, drawn by Ray tasks into their temporary files and written here, as drawn here
+    for folder in ("figures", "gifs"):
+        drawn = {p.name: p.read_bytes() for p in (tmp_path / "local" / folder).iterdir()}
+        assert drawn and drawn == {p.name: p.read_bytes() for p in (tmp_path / "ray" / folder).iterdir()}, folder
 
 
 @needs_ray

@@ -23,9 +23,10 @@ the learned policies load, and the figures, each queued once its data is there;
 this process runs the learned policies' batches and takes back whatever the
 worker has not begun when it is free.
 
-``--ray`` runs each policy's batch of each case group, and its sweeps, as a Ray
-task (:mod:`train.ray_jobs`), on a local Ray instance or, with ``--ray-address``,
-on a cluster; the report is the same, number for number.
+``--ray`` runs all of that as Ray tasks (:mod:`train.ray_jobs`): each policy's
+batch of each case group, its sweeps, the animations and the figures, on a
+local Ray instance or, with ``--ray-address``, on a cluster; the report is the
+same, number for number.
 
 The suites (scenarios, orderings, limits, lengths, seeds, sweeps) are data in
 :mod:`train.suites`; ``--suite beyond`` runs the neighbourhood of the case
@@ -35,7 +36,6 @@ beyond the analytic controllers (train/BEYOND_BASELINES.md).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import functools
 import inspect
@@ -424,11 +424,13 @@ def evaluate(
     ``batched``: the cases and sweeps as batches, with the figures, the animations and the analytic
     baselines' sweeps in a second process meanwhile (:mod:`train.jobs`; the default), or one env per
     case and per frequency, one thing after another, as before batching (the same numbers, slower).
-    ``ray`` (implied by ``ray_address``): each policy's batch of each case group, and its sweeps, as a Ray
-    task (:mod:`train.ray_jobs`) on a local Ray instance of ``ray_num_cpus`` CPUs (default: all), or on the
-    cluster at ``ray_address`` (``HOST:PORT``, ``ray://HOST:PORT``, ``auto``; an unreachable one is a
-    :class:`~platoon_gym.train.ray_cluster.RayAddressError` within 30 s); the figures and animations stay in
-    this machine's worker process. The same numbers as without Ray; an initialised Ray is used as it is."""
+    ``ray`` (implied by ``ray_address``): every job the worker process would take, and the learned policies'
+    batches and sweeps too, as a Ray task (:mod:`train.ray_jobs`): each policy's batch of each case group, its
+    sweeps, animations and figures (drawn on the worker, written here), on a local Ray instance of
+    ``ray_num_cpus`` CPUs (default: all) or on the cluster at ``ray_address`` (``HOST:PORT``,
+    ``ray://HOST:PORT``, ``auto``; an unreachable one is a
+    :class:`~platoon_gym.train.ray_cluster.RayAddressError` within 30 s). The same numbers as without Ray; an
+    initialised Ray is used as it is."""
     ray = ray or ray_address is not None
     if ray and not batched:
         raise ValueError("ray: the Ray tasks run the batches; batched=False (one env per case, here) cannot use Ray")
@@ -439,25 +441,21 @@ def evaluate(
         raise ValueError(f"ray_num_cpus must be an integer >= 1, got {ray_num_cpus!r}")
     suite_obj = get_suite(suite, seeds, n_trucks)
     # the worker starts before any policy loads: it can then be forked (no torch in this process yet)
-    with Jobs(processes=batched) as jobs:
-        tasks = RayJobs(ray_address, num_cpus=ray_num_cpus) if ray else contextlib.nullcontext(jobs)
-        with tasks as tasks:
-            return _evaluate(policies, suite, suite_obj, n_trucks, Path(output), gifs, progress, on_episode,
-                             command, batched, jobs, tasks, trust_model_code)
+    with (RayJobs(ray_address, num_cpus=ray_num_cpus) if ray else Jobs(processes=batched)) as jobs:
+        return _evaluate(policies, suite, suite_obj, n_trucks, Path(output), gifs, progress, on_episode, command,
+                         batched, jobs, trust_model_code)
 
 
 def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Suite, n_trucks: Sequence[int] | None,
               out: Path, gifs: bool, progress: bool, on_episode: Callable[[dict[str, Any]], None] | None,
-              command: str, batched: bool, jobs: Jobs, tasks: Jobs | RayJobs, trust_model_code: bool) -> Evaluation:
-    """The run of :func:`evaluate`: the episodes' batches and the sweeps go to ``tasks`` (``jobs``, or the Ray
-    tasks), the figures and animations to ``jobs``."""
+              command: str, batched: bool, jobs: Jobs | RayJobs, trust_model_code: bool) -> Evaluation:
     from tqdm import tqdm
 
     suite_name = suite if isinstance(suite, str) else "custom"
     specs = list(policies) if policies is not None else default_policies()
     # the baselines' batches, animations and sweeps go to the worker before a learned policy loads (seconds of
     # torch), so that it runs them meanwhile
-    early, early_batches = _queue_baselines_early(jobs, tasks, specs, suite_obj, gifs) if batched else ({}, {})
+    early, early_batches = _queue_baselines_early(jobs, specs, suite_obj, gifs) if batched else ({}, {})
     loaded = load_policies(specs, suite_obj.dt, trust=trust_model_code)
     if n_trucks is None:  # evaluate learned policies on their trained length too
         trained = {int(n) for p in loaded.values() if (n := (getattr(p, "config", None) or {}).get("n_trucks"))}
@@ -481,7 +479,7 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
         for i, (name, policy) in enumerate(loaded.items()):
             queued = early.get(i)
             if queued is None or queued["name"] != name:
-                queued = _queue_policy(jobs, tasks, name, runners[name], suite_obj, gifs,
+                queued = _queue_policy(jobs, name, runners[name], suite_obj, gifs,
                                        here=isinstance(policy, LearnedPolicy))
             if "animation" in queued:
                 animations[name] = queued["animation"]
@@ -527,11 +525,11 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                 for shared, rows in plan:
                     batch = [cases[i] for i in rows]
                     for k, (name, runner) in enumerate(runners.items()):
-                        job = early_batches.get((k, name, tuple(case.id for case in batch))) or tasks.submit(
+                        job = early_batches.get((k, name, tuple(case.id for case in batch))) or jobs.submit(
                             _batch_job, runner, name, batch, shared, suite_obj.dt, keep,
                             here=isinstance(loaded[name], LearnedPolicy))
                         batches[job] = (name, batch, shared)
-                for job in tasks.as_completed(list(batches)):
+                for job in jobs.as_completed(list(batches)):
                     name, batch, shared = batches[job]
                     bar.set_description(f"{name} {len(batch)} cases of {shared['n_trucks']} trucks")
                     for case, (record, traj) in zip(batch, job.result()):
@@ -539,7 +537,7 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                     log.flush()
                 bar.set_description("sweeps")
                 # the learned policies' here, and any the worker has not begun
-                tasks.wait(list(dict.fromkeys(job for job, _ in sweeps.values())))
+                jobs.wait(list(dict.fromkeys(job for job, _ in sweeps.values())))
                 for sweep in suite_obj.sweeps:
                     for name in loaded:
                         collect(sweep, name, *sweeps[(sweep.name, name)])
@@ -586,23 +584,22 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
     return result
 
 
-def _queue_policy(jobs: Jobs, tasks: Jobs | RayJobs, name: str, runner: Any, suite: Suite, gifs: bool,
-                  here: bool) -> dict[str, Any]:
-    """Queue one policy's animation (if the suite has one and gifs are wanted; to ``jobs``) and its sweeps, one
-    job per sweep group (to ``tasks``): {"name": name, "animation": job, "sweeps": [job per group]}."""
+def _queue_policy(jobs: Jobs, name: str, runner: Any, suite: Suite, gifs: bool, here: bool) -> dict[str, Any]:
+    """Queue one policy's animation (if the suite has one and gifs are wanted) and its sweeps, one job per
+    sweep group: {"name": name, "animation": job, "sweeps": [job per group]}."""
     queued: dict[str, Any] = {"name": name, "sweeps": []}
     if gifs and suite.gif_case:
         queued["animation"] = report.submit_animations(jobs, suite, {name: runner}, here=here)[name]
     for group in sweep_groups(suite.sweeps):
         first = group[0]
-        queued["sweeps"].append(tasks.submit(
+        queued["sweeps"].append(jobs.submit(
             _sweep_group, [dict(sweep.env) for sweep in group], runner, first.omegas, amplitude=first.amplitude,
             dt=suite.dt, settle_time=first.settle_time, n_periods=first.n_periods,
             max_settle_time=first.max_settle_time, label=name, here=here))
     return queued
 
 
-def _queue_baselines_early(jobs: Jobs, tasks: Jobs | RayJobs, specs: Sequence[str], suite: Suite,
+def _queue_baselines_early(jobs: Jobs, specs: Sequence[str], suite: Suite,
                            gifs: bool) -> tuple[dict[int, dict[str, Any]], dict[tuple, Job]]:
     """Queue for the worker what the analytic baselines among ``specs`` will run (they load at once), before
     the learned policies load: their batches of the suite's cases, then their animations and sweeps. Returns
@@ -636,10 +633,9 @@ def _queue_baselines_early(jobs: Jobs, tasks: Jobs | RayJobs, specs: Sequence[st
     for shared, rows in plan:  # batches first: the figures of their kept episodes wait for them
         batch = [cases[i] for i in rows]
         for i, (name, policy) in baselines.items():
-            batches[(i, name, tuple(case.id for case in batch))] = tasks.submit(
+            batches[(i, name, tuple(case.id for case in batch))] = jobs.submit(
                 _batch_job, policy, name, batch, shared, suite.dt, keep)
-    queued = {i: _queue_policy(jobs, tasks, name, policy, suite, gifs, here=False)
-              for i, (name, policy) in baselines.items()}
+    queued = {i: _queue_policy(jobs, name, policy, suite, gifs, here=False) for i, (name, policy) in baselines.items()}
     return queued, batches
 
 
@@ -699,8 +695,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also load model files that run code when loaded (a bare SB3 zip, a vecnormalize.pkl): "
                              "only for files whose origin you trust")
     parser.add_argument("--ray", action="store_true",
-                        help="each policy's batch of each case group, and its sweeps, as a Ray task (needs the ray "
-                             "extra); on a new local Ray instance unless --ray-address is given; the same numbers")
+                        help="the batches of the case groups, the sweeps, animations and figures as Ray tasks (needs "
+                             "the ray extra), on a new local Ray instance unless --ray-address is given; the same "
+                             "numbers")
     parser.add_argument("--ray-address", default=None, metavar="HOST:PORT",
                         help="run the tasks on the Ray cluster there (HOST:PORT, ray://HOST:PORT or auto; implies --ray)")
     parser.add_argument("--ray-num-cpus", type=int, default=None, metavar="N",

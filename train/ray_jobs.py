@@ -1,36 +1,49 @@
-"""Ray tasks for the case groups of an evaluation (``train.evaluate --ray``).
+"""Ray tasks for an evaluation (``train.evaluate --ray``).
 
-:class:`RayJobs` takes the jobs :mod:`train.evaluate` would give its local
-worker process (:class:`train.jobs.Jobs`) for the episodes and the frequency
-sweeps: each job (one policy on one group of cases, :func:`train.evaluate.case_batches`,
-or one policy's sweep group) is a Ray task, placed by Ray on whichever worker
-of the local instance or the cluster is free. The figures and animations stay
-with the local :class:`~train.jobs.Jobs`: they write into the report folder,
-which a cluster's nodes may not see.
+:class:`RayJobs` has the interface of :class:`train.jobs.Jobs` and takes every
+job of a batched evaluation: each policy's batch of each case group
+(:func:`train.evaluate.case_batches`), its sweep groups, its animation and the
+report's figures, each a Ray task, placed by Ray on whichever worker CPU of the
+local instance or the cluster is free. So N worker CPUs run N jobs at once and
+this process only hands them out and writes what comes back.
 
 A job is a module-level function of picklable arguments whose result depends on
 its arguments alone, so a task returns what the same call returns here, number
 for number (the test compares the two reports). The policies travel as objects
 (one copy each in Ray's object store, however many tasks use it), not as specs
-to load again: a node needs platoon_gym installed, not the model files.
+to load again: a node needs platoon_gym installed, not the model files. A job
+whose first argument is a :class:`pathlib.Path` writes that file (a figure): it
+runs on the worker into a temporary file whose bytes come back and are written
+here, at the path, when the job is waited for, so a cluster's nodes need not
+see the report folder.
 """
 
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
+from platoon_gym.train import atomic
 from platoon_gym.train.ray_cluster import connect
 
 __all__ = ["RayJob", "RayJobs"]
 
 
-def _call(fn: Callable[..., Any], first: Any, rest: tuple, kwargs: dict) -> tuple[bool, Any]:
+def _call(fn: Callable[..., Any], first: Any, rest: tuple, kwargs: dict, file_name: str | None) -> tuple[bool, Any]:
     """In the Ray worker: (True, value) or (False, the job's exception) of ``fn(first, *rest, **kwargs)``, so that
     a job's failure comes back as the value it is (raised where its result is asked for, as
     :class:`train.jobs.Job` raises it). ``first`` is a top-level argument: Ray hands the task the object of a
-    stored reference there (the policy, uploaded once), not the reference."""
+    stored reference there (the policy, uploaded once), not the reference. ``file_name``: ``first`` was the
+    path of the file the job writes; it writes a temporary file of that name instead, and the value is
+    (fn's value, the file's bytes or None when it wrote none)."""
     try:
-        return True, fn(first, *rest, **kwargs)
+        if file_name is None:
+            return True, fn(first, *rest, **kwargs)
+        with tempfile.TemporaryDirectory(prefix="platoon-ray-job-") as folder:
+            path = Path(folder) / file_name
+            value = fn(path, *rest, **kwargs)
+            return True, (value, path.read_bytes() if path.is_file() else None)
     except Exception as exc:
         return False, exc
 
@@ -52,10 +65,10 @@ class _RefState:
 class RayJob:
     """One submitted job: its Ray object reference; ``result()`` waits for it and raises the job's exception."""
 
-    __slots__ = ("ref", "future", "done", "value", "error", "_ray")
+    __slots__ = ("ref", "future", "done", "value", "error", "path", "_ray")
 
-    def __init__(self, ray: Any, ref: Any) -> None:
-        self._ray, self.ref = ray, ref
+    def __init__(self, ray: Any, ref: Any, path: Path | None = None) -> None:
+        self._ray, self.ref, self.path = ray, ref, path
         self.future = _RefState(ray, ref)
         self.done, self.value, self.error = False, None, None
 
@@ -63,6 +76,11 @@ class RayJob:
         if not self.done:
             ok, outcome = self._ray.get(self.ref)
             self.value, self.error = (outcome, None) if ok else (None, outcome)
+            if ok and self.path is not None:  # the file the job wrote on the worker, written here
+                self.value, data = outcome
+                if data is not None:
+                    self.path.parent.mkdir(parents=True, exist_ok=True)
+                    atomic.write_file(self.path, lambda tmp: tmp.write_bytes(data))
             self.done = True
         if self.error is not None:
             raise self.error
@@ -71,7 +89,7 @@ class RayJob:
 
 class RayJobs:
     """Jobs as Ray tasks, with :class:`train.jobs.Jobs`' interface (``submit``, ``wait``, ``as_completed``,
-    ``close``). ``address``/``num_cpus``: as :func:`train.ray_cluster.connect` (None: a local instance of
+    ``close``, ``parallel``). ``address``/``num_cpus``: as :func:`train.ray_cluster.connect` (None: a local instance of
     ``num_cpus`` CPUs, default all; an initialised Ray is used as it is). ``cpus_per_job``: CPUs Ray reserves
     per task, so how many run at once on a node. Use as a context manager: leaving it cancels the tasks not
     finished (an interrupt); Ray itself is left running for the next evaluation (it ends with the process)."""
@@ -97,20 +115,30 @@ class RayJobs:
         return kept[1]
 
     def submit(self, fn: Callable[..., Any], *args: Any, here: bool = False, **kwargs: Any) -> RayJob:
-        """Run ``fn(*args, **kwargs)`` as a Ray task. ``here`` (a learned policy, which the local worker process
-        leaves to the process holding its model) is ignored: the task gets its own copy of the policy."""
+        """Run ``fn(*args, **kwargs)`` as a Ray task (a first argument that is a Path: see the module docstring).
+        ``here`` (a learned policy, which the local worker process leaves to the process holding its model) is
+        ignored: the task gets its own copy of the policy."""
         del here
         if not args:
-            raise TypeError("RayJobs.submit needs the job's first argument (the policy, or a sweep group's envs)")
-        job = RayJob(self._ray, self._task.remote(fn, self._stored_ref(args[0]), args[1:], kwargs))
+            raise TypeError("RayJobs.submit needs the job's first argument (a policy, the envs, a case or a path)")
+        path = args[0] if isinstance(args[0], Path) else None
+        first = None if path is not None else self._stored_ref(args[0])
+        ref = self._task.remote(fn, first, args[1:], kwargs, path.name if path is not None else None)
+        job = RayJob(self._ray, ref, path)
         self._jobs.append(job)
         return job
 
     def wait(self, jobs: Sequence[RayJob] | None = None) -> None:
-        """Wait for ``jobs`` (None: every job submitted), without raising their errors (ask ``result``)."""
+        """Wait for ``jobs`` (None: every job submitted), without raising their errors (ask ``result``); the files
+        they wrote are in place after it."""
         pending = [job for job in (self._jobs if jobs is None else jobs) if not job.done]
         if pending:
             self._ray.wait([job.ref for job in pending], num_returns=len(pending))
+        for job in pending:
+            try:
+                job.result()
+            except Exception:
+                pass
 
     def as_completed(self, jobs: Sequence[RayJob]) -> Iterator[RayJob]:
         """Yield each of ``jobs`` once its task is done, in the order they finish."""
