@@ -1,20 +1,21 @@
 """Wall time of ``train.evaluate --ray`` on a local Ray instance of 1 and of 2 worker CPUs.
 
     python -m benchmarks.ray_eval                         # default suite, 1 and 2 workers, 3 timed runs each
-    python -m benchmarks.ray_eval --repeats 5 --workers 1 2 --suite quick
+    python -m benchmarks.ray_eval --no-gif --repeats 5    # without the animations
 
 For each worker count a fresh process starts a local Ray instance with that many
 CPUs (``ray.init(num_cpus=N)``: at most N tasks at once, one CPU each), runs the
 suite once untimed (Ray starts its worker processes, which import platoon_gym
 and torch, on the first tasks; a cluster that is up has them), then ``--repeats``
-timed runs of :func:`platoon_gym.train.evaluate.evaluate` (default policies, no
-animations: ``--gifs`` to include them). A run's time is the whole call: loading
-the policies, the Ray tasks (the batch of each case group per policy, the
-sweeps), the figures and the report files; "tasks" is the report's own wall time
-(from the first batch to the last sweep). The local run (no Ray: this process
-and its one worker process, :mod:`train.jobs`) is timed the same way, for
-reference. Every run's metrics.csv and results.jsonl are compared with the local
-run's: the table says whether all were identical byte for byte.
+timed runs of :func:`platoon_gym.train.evaluate.evaluate` (default policies; the
+animations as the command writes them, ``--no-gif`` without them). A run's time
+is the whole call: loading the policies, the Ray tasks (the batch of each case
+group per policy, the sweeps, the animations, the figures) and the report files
+this process writes; "tasks" is the report's own wall time (from the first batch
+to the last sweep). The local run (no Ray: this process and its one worker
+process, :mod:`train.jobs`) is timed the same way, for reference. Every run's
+metrics.csv and results.jsonl are compared with the local run's: the table says
+whether all were identical byte for byte.
 
 The speed-up is the median time with 1 worker over the median with 2. The
 machine this runs on may be shared: the load average before and after is printed.
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--suite", default="default", help="evaluation suite (default: %(default)s)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="Ray worker CPUs to compare")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per setting (default: %(default)s)")
-    parser.add_argument("--gifs", action="store_true", help="also write the animations")
+    parser.add_argument("--no-gif", dest="gifs", action="store_false", help="skip the animations")
     parser.add_argument("--no-local", action="store_true", help="skip the local (no Ray) reference row")
     parser.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)  # one setting, in a fresh process
     parser.add_argument("--out", default=None, help=argparse.SUPPRESS)
@@ -89,8 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         for workers in settings:
             command = [sys.executable, "-m", "benchmarks.ray_eval", "--child", str(workers), "--suite", args.suite,
                        "--repeats", str(args.repeats), "--out", str(Path(tmp) / f"w{workers}")]
-            if args.gifs:
-                command.append("--gifs")
+            if not args.gifs:
+                command.append("--no-gif")
             done = subprocess.run(command, stdout=subprocess.PIPE, text=True, check=True)
             rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
     load_after = os.getloadavg()
