@@ -23,8 +23,8 @@ except ImportError:
 
 from platoon_gym.metrics import episode_metrics  # noqa: E402
 from platoon_gym.rollout import rollout  # noqa: E402
-from platoon_gym.train.rllib_support import (SHARED_POLICY, example_config, load_rllib_policy,  # noqa: E402
-                                             make_multi_agent_env, make_single_env, shared_policy, train_rllib)
+from platoon_gym.train.rllib_support import (SHARED_POLICY, load_rllib_policy,  # noqa: E402
+                                             make_multi_agent_env, make_single_env, shared_policy)
 from platoon_gym.train.serialization import UntrustedFileError  # noqa: E402
 
 THESIS = "PlatoonGym/Thesis-v0"
@@ -47,10 +47,14 @@ def test_the_envs_rllib_builds():
 def trained(tmp_path_factory):
     import ray
 
+    from platoon_gym.train.rllib_support import main
+
     ray.init(address="local", num_cpus=2, include_dashboard=False)
-    try:
-        config = example_config(THESIS, train_batch_size=600, minibatch_size=200, num_epochs=1, hidden=(16,))
-        yield train_rllib(config, iterations=2, out_dir=tmp_path_factory.mktemp("rllib") / "shared_ppo")
+    try:  # the command (the README's), on the local Ray of 2 CPUs started here
+        out = tmp_path_factory.mktemp("rllib") / "shared_ppo"
+        assert main(["--env", THESIS, "--iterations", "2", "--train-batch-size", "600", "--minibatch-size", "200",
+                     "--num-epochs", "1", "--hidden", "16", "-o", str(out)]) == 0
+        yield out
     finally:
         ray.shutdown()
 
@@ -78,3 +82,25 @@ def test_shared_ppo_trains_two_iterations_and_is_evaluated_through_predict(train
     assert rollout(ten, policy, seed=0, max_steps=20).n_steps == 20
     with pytest.warns(UserWarning, match="dt = 0.05"):
         load_rllib_policy(trained, dt=0.05, trust=True)
+
+
+def test_the_trained_folder_enters_the_evaluation_report_like_any_policy(trained, tmp_path):
+    from platoon_gym.train import policies
+    from platoon_gym.train.evaluate import evaluate
+    from platoon_gym.train.rllib_support import POLICY_FILE
+
+    assert policies.RLLIB_POLICY_FILE == POLICY_FILE  # how load_policy tells an RLlib folder
+    with pytest.raises(ValueError, match="trust"):  # the checkpoint is unpickled: only with trust
+        evaluate(["cacc", str(trained)], "quick", output=tmp_path / "untrusted", gifs=False)
+    result = evaluate(["cacc", str(trained)], "quick", output=tmp_path / "report", gifs=False, trust_model_code=True)
+    mine = [r for r in result.records if r["policy"] == "rllib_shared_ppo"]
+    assert len(mine) == result.n_cases and all(r["status"] == "ok" for r in mine)
+    assert "rllib_shared_ppo" in (tmp_path / "report" / "report.md").read_text()
+    assert set(result.sweeps["homogeneous"]) == {"cacc", "rllib_shared_ppo"}
+
+
+def test_bad_command_arguments_are_named(tmp_path):
+    from platoon_gym.train.rllib_support import main
+
+    with pytest.raises(SystemExit, match="--iterations must be an integer >= 1, got 0"):
+        main(["--iterations", "0", "-o", str(tmp_path / "x")])

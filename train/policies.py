@@ -103,6 +103,9 @@ class LearnedPolicy:
 RUN_KEYS = ("algo", "setup", "hyperparams", "policy_io", "n_controlled")
 #: checkpoint folders hold this manifest (platoon_gym.train.checkpoints)
 CHECKPOINT_MANIFEST = "checkpoint.json"
+#: a folder written by platoon_gym.train.rllib_support.train_rllib holds this file (its POLICY_FILE; a test
+#: checks the two agree): named here so that loading an SB3 run never imports the RLlib module
+RLLIB_POLICY_FILE = "rllib_policy.yaml"
 
 
 def read_run_config(run_dir: Path) -> dict[str, Any]:
@@ -249,8 +252,10 @@ def load_policy(spec: str, *, dt: float, trust: bool = False) -> Any:
 
     A model with a platoon_gym ``config.yaml`` (its folder's, or for a checkpoint
     its run's) is rebuilt from it, and nothing is unpickled. ``trust=True`` is
-    needed for what would run code from a file: a bare SB3 zip (SB3's ``load``)
-    or an old run's ``vecnormalize.pkl``; without it they raise
+    needed for what would run code from a file: a bare SB3 zip (SB3's ``load``),
+    an old run's ``vecnormalize.pkl``, or a folder written by
+    :func:`platoon_gym.train.rllib_support.train_rllib` (RLlib's checkpoint, which
+    needs the ``rllib`` extra); without it they raise
     :class:`~platoon_gym.train.serialization.UntrustedFileError`.
 
     ``dt`` [s] is the env's control period: required by the dynamic baselines;
@@ -263,6 +268,10 @@ def load_policy(spec: str, *, dt: float, trust: bool = False) -> Any:
     if baseline is not None:  # "name" or "name:option=value,..."
         name, options = baseline
         return make_baseline(name, dt=dt, **options)
+    if (Path(str(spec)) / RLLIB_POLICY_FILE).is_file():
+        from platoon_gym.train.rllib_support import load_rllib_policy
+
+        return load_rllib_policy(spec, dt, trust=trust)
     model_path, run_dir = _resolve_model_path(str(spec))
     if run_dir is None:
         model, io, setup, rows = _load_bare_model(model_path, trust)

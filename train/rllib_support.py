@@ -273,3 +273,59 @@ def load_rllib_policy(path: str | Path, dt: float | None = None, *, trust: bool 
                       stacklevel=2)
     io = PolicyIO.from_config(info["policy_io"], where=f"{folder / POLICY_FILE}: policy_io")
     return RLlibPolicy(module, io, name=f"rllib_{info.get('name', folder.name)}", dt=trained_dt, config=info)
+
+
+# --- command line --------------------------------------------------------------------------------
+
+
+def build_parser() -> Any:
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog="python -m platoon_gym.train.rllib_support",
+        description="Train the example multi-agent PPO (one policy shared by every follower) with RLlib and save it "
+                    "for load_rllib_policy / train.evaluate --policies FOLDER --trust-model-code.")
+    parser.add_argument("--env", default="PlatoonGym/Thesis-v0", help="registered platoon id (default: %(default)s)")
+    parser.add_argument("--iterations", type=int, default=50, help="RLlib training iterations (default: %(default)s)")
+    parser.add_argument("-o", "--output", default="runs/rllib/shared_ppo", help="output folder, new or empty "
+                        "(default: %(default)s)")
+    parser.add_argument("--train-batch-size", type=int, default=4000, help="env steps per iteration (default: %(default)s)")
+    parser.add_argument("--minibatch-size", type=int, default=500, help="(default: %(default)s)")
+    parser.add_argument("--num-epochs", type=int, default=10, help="SGD passes per iteration (default: %(default)s)")
+    parser.add_argument("--hidden", type=int, nargs="+", default=[64, 64], help="hidden layer widths (default: 64 64)")
+    parser.add_argument("--lr", type=float, default=3e-4, help="learning rate (default: %(default)s)")
+    parser.add_argument("--num-env-runners", type=int, default=0,
+                        help="sampling processes (default: 0, sampling in the driver; raise it on a cluster)")
+    parser.add_argument("--seed", type=int, default=0, help="(default: %(default)s)")
+    parser.add_argument("--ray-address", default=None,
+                        help="HOST:PORT or ray://HOST:PORT of a running cluster, or auto (default: a local Ray instance)")
+    parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance (default: all)")
+    return parser
+
+
+def main(argv: Any = None) -> int:
+    from platoon_gym.train.ray_cluster import MissingExtraError, RayAddressError, connect
+
+    args = build_parser().parse_args(argv)
+    for label, value, low in (("--iterations", args.iterations, 1), ("--train-batch-size", args.train_batch_size, 1),
+                              ("--minibatch-size", args.minibatch_size, 1), ("--num-epochs", args.num_epochs, 1),
+                              ("--num-env-runners", args.num_env_runners, 0)):
+        if value < low:
+            raise SystemExit(f"error: {label} must be an integer >= {low}, got {value}")
+    if any(width < 1 for width in args.hidden) or not args.lr > 0:
+        raise SystemExit("error: --hidden widths must be >= 1 and --lr > 0")
+    try:
+        config = example_config(args.env, train_batch_size=args.train_batch_size, minibatch_size=args.minibatch_size,
+                                num_epochs=args.num_epochs, hidden=tuple(args.hidden), lr=args.lr,
+                                num_env_runners=args.num_env_runners, seed=args.seed)
+        connect(args.ray_address, num_cpus=args.num_cpus, feature="RLlib training", extra="rllib")
+        out = train_rllib(config, args.iterations, args.output)
+    except (ValueError, FileExistsError, MissingExtraError, RayAddressError, gym.error.Error) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    print(f"trained {args.iterations} iterations: {out} "
+          f"(evaluate: python -m platoon_gym.train.evaluate --policies {out} --trust-model-code)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
