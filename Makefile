@@ -7,6 +7,9 @@ PYTHON ?= python3
 TORCH ?= torch==2.13.0
 PY := $(VENV)/bin/python
 RLLIB_PY := $(RLLIB_VENV)/bin/python
+# What runs in RLlib's environment: the RLlib tests, and the env, multi-agent env and import tests on the
+# gymnasium RLlib pins (what RLlib drives); the rest of the suite runs once, in the main environment
+RLLIB_TESTS ?= tests/test_rllib.py tests/test_env.py tests/test_multi_agent.py tests/test_imports.py
 
 .PHONY: run simulate test test-rllib bench clean
 
@@ -38,10 +41,9 @@ bench: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
-# The whole suite again with RLlib installed, on the gymnasium it pins (1.2.2): the RLlib
-# tests, and every other test on that gymnasium too
+# The RLlib tests with RLlib installed, and the envs' tests on the gymnasium it pins (1.2.2)
 test-rllib: $(RLLIB_VENV)/.installed
-	$(RLLIB_PY) -m pytest -q
+	$(RLLIB_PY) -m pytest -q $(RLLIB_TESTS)
 
 clean:
 	rm -rf $(VENV) $(RLLIB_VENV) simulate-output reports

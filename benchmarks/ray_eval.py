@@ -3,22 +3,24 @@
     python -m benchmarks.ray_eval                         # default suite, 1 and 2 workers, 3 timed runs each
     python -m benchmarks.ray_eval --no-gif --repeats 5    # without the animations
 
-For each worker count a fresh process starts a local Ray instance with that many
-CPUs (``ray.init(num_cpus=N)``: at most N tasks at once, one CPU each), runs the
-suite once untimed (Ray starts its worker processes, which import platoon_gym
-and torch, on the first tasks; a cluster that is up has them), then ``--repeats``
-timed runs of :func:`platoon_gym.train.evaluate.evaluate` (default policies; the
-animations as the command writes them, ``--no-gif`` without them). A run's time
-is the whole call: loading the policies, the Ray tasks (the batch of each case
-group per policy, the sweeps, the animations, the figures) and the report files
-this process writes; "tasks" is the report's own wall time (from the first batch
-to the last sweep). The local run (no Ray: this process and its one worker
-process, :mod:`train.jobs`) is timed the same way, for reference. Every run's
-metrics.csv and results.jsonl are compared with the local run's: the table says
-whether all were identical byte for byte.
+For each worker count a child process starts a local Ray instance with that many
+CPUs (``ray.init(num_cpus=N)``: at most N tasks at once, one CPU each) and runs
+the suite once untimed (Ray starts its worker processes, which import
+platoon_gym and torch, on the first tasks; a cluster that is up has them). The
+children stay up, and the timed runs of :func:`platoon_gym.train.evaluate.evaluate`
+(default policies; the animations as the command writes them, ``--no-gif``
+without them) go round-robin, one run per setting per round, ``--repeats``
+rounds: a machine shared with other work loads every setting alike, and the
+ratio of the two runs of one round is taken as well as the ratio of the medians.
+A run's time is the whole call: loading the policies, the Ray tasks (the batch of
+each case group per policy, the sweeps, the animations, the figures) and the
+report files this process writes; "tasks" is the report's own wall time (from
+the first batch to the last sweep). The local run (no Ray: this process and its
+one worker process, :mod:`train.jobs`) is timed the same way, for reference.
+Every run's metrics.csv and results.jsonl are compared with the local run's:
+the table says whether all were identical byte for byte.
 
-The speed-up is the median time with 1 worker over the median with 2. The
-machine this runs on may be shared: the load average before and after is printed.
+The load average before and after is printed: the machine may be shared.
 """
 
 from __future__ import annotations
@@ -41,8 +43,9 @@ def _digest(folder: Path) -> str:
     return hashlib.sha256(b"".join((folder / name).read_bytes() for name in COMPARED)).hexdigest()
 
 
-def measure(workers: int, suite: str, repeats: int, gifs: bool, out: Path) -> dict:
-    """In this process: (optionally) start Ray with ``workers`` CPUs, one warm-up run, ``repeats`` timed runs."""
+def child(workers: int, suite: str, gifs: bool, out: Path) -> None:
+    """In a child process: (optionally) start Ray with ``workers`` CPUs and warm it up with one run, then one
+    timed run per line read from stdin, each answered with a JSON line on stdout."""
     from platoon_gym.train.evaluate import evaluate
 
     ray_kwargs = {}
@@ -51,21 +54,16 @@ def measure(workers: int, suite: str, repeats: int, gifs: bool, out: Path) -> di
 
         ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
         ray_kwargs = {"ray": True}
-    runs, tasks, digests = [], [], set()
-    for k in range(repeats + 1):
+
+    def run(k: int) -> dict:
         folder = out / f"run_{k}"
         start = time.perf_counter()
         result = evaluate(None, suite, output=folder, gifs=gifs, **ray_kwargs)
-        elapsed = time.perf_counter() - start
-        digests.add(_digest(folder))
-        if k:  # the first run warms up Ray's workers
-            runs.append(elapsed)
-            tasks.append(result.wall_time)
-        else:
-            warmup = elapsed
-        print(f"  {workers or 'local'}: run {k}{' (warm-up)' if not k else ''} {elapsed:.2f} s", file=sys.stderr,
-              flush=True)
-    return {"workers": workers, "warmup_s": warmup, "runs_s": runs, "tasks_s": tasks, "digests": sorted(digests)}
+        return {"run_s": time.perf_counter() - start, "tasks_s": result.wall_time, "digest": _digest(folder)}
+
+    print(json.dumps(run(0)), flush=True)  # the warm-up
+    for k, _ in enumerate(sys.stdin, start=1):
+        print(json.dumps(run(k)), flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,19 +79,37 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 1 or any(w < 1 for w in args.workers):
         parser.error("--repeats and --workers must be >= 1")
     if args.child is not None:
-        print(json.dumps(measure(args.child, args.suite, args.repeats, args.gifs, Path(args.out))))
+        child(args.child, args.suite, args.gifs, Path(args.out))
         return 0
     settings = ([] if args.no_local else [0]) + list(args.workers)
-    rows = []
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
+        children = {}
         for workers in settings:
             command = [sys.executable, "-m", "benchmarks.ray_eval", "--child", str(workers), "--suite", args.suite,
-                       "--repeats", str(args.repeats), "--out", str(Path(tmp) / f"w{workers}")]
-            if not args.gifs:
-                command.append("--no-gif")
-            done = subprocess.run(command, stdout=subprocess.PIPE, text=True, check=True)
-            rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+                       "--out", str(Path(tmp) / f"w{workers}")] + ([] if args.gifs else ["--no-gif"])
+            children[workers] = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        try:
+            rows = {w: {"workers": w, "runs_s": [], "tasks_s": [], "digests": set()} for w in settings}
+            for workers, proc in children.items():  # the warm-ups (the children run them at once, on start)
+                rows[workers]["warmup_s"] = json.loads(proc.stdout.readline())["run_s"]
+            for k in range(args.repeats):
+                for workers, proc in children.items():
+                    proc.stdin.write("run\n")
+                    proc.stdin.flush()
+                    answer = proc.stdout.readline()
+                    if not answer:
+                        raise SystemExit(f"the child with {workers} worker(s) ended")
+                    done = json.loads(answer)
+                    rows[workers]["runs_s"].append(done["run_s"])
+                    rows[workers]["tasks_s"].append(done["tasks_s"])
+                    rows[workers]["digests"].add(done["digest"])
+                    print(f"  round {k + 1}: {workers or 'local'} {done['run_s']:.2f} s", file=sys.stderr, flush=True)
+        finally:
+            for proc in children.values():
+                proc.stdin.close()
+                proc.wait(timeout=120)
+    rows = [{**row, "digests": sorted(row["digests"])} for row in rows.values()]
     load_after = os.getloadavg()
     reference = rows[0]["digests"] if rows else []
     identical = all(row["digests"] == reference and len(row["digests"]) == 1 for row in rows)
@@ -108,7 +124,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {label} | {medians[row['workers']]:.2f} | {', '.join(f'{t:.2f}' for t in row['runs_s'])} | "
               f"{statistics.median(row['tasks_s']):.2f} | {row['warmup_s']:.2f} |")
     if 1 in medians and 2 in medians:
-        print(f"speed-up, 2 workers over 1: {medians[1] / medians[2]:.2f}x (target >= 1.6x)")
+        one, two = (next(row["runs_s"] for row in rows if row["workers"] == w) for w in (1, 2))
+        rounds = [a / b for a, b in zip(one, two)]
+        print(f"speed-up, 2 workers over 1: {medians[1] / medians[2]:.2f}x the medians; per round "
+              f"{', '.join(f'{r:.2f}' for r in rounds)} (median {statistics.median(rounds):.2f}x); target >= 1.6x")
     print(f"metrics.csv and results.jsonl identical in every run: {identical}")
     return 0
 

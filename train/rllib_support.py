@@ -5,7 +5,8 @@ behind the project's ``predict`` so that it is evaluated like any other policy.
 
 Needs the ``rllib`` extra, ``pip install 'platoon-gym[rllib,pettingzoo]'``:
 ray[rllib] 2.60 pins gymnasium==1.2.2, so that extra replaces a newer gymnasium;
-keep it in its own environment (the test suite passes on both).
+keep it in its own environment (``make test-rllib``: the RLlib tests and the envs' tests
+pass there, on gymnasium 1.2.2).
 
     from platoon_gym.train.rllib_support import example_config, train_rllib, load_rllib_policy
     run = train_rllib(example_config("PlatoonGym/Thesis-v0"), iterations=50, out_dir="runs/rllib/shared_ppo")
