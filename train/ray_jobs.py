@@ -29,6 +29,9 @@ from platoon_gym.train.ray_cluster import connect
 
 __all__ = ["RayJob", "RayJobs"]
 
+#: times Ray runs a task again whose worker process or node died under it
+TASK_RETRIES = 2
+
 
 def _call(fn: Callable[..., Any], first: Any, rest: tuple, kwargs: dict, file_name: str | None) -> tuple[bool, Any]:
     """In the Ray worker: (True, value) or (False, the job's exception) of ``fn(first, *rest, **kwargs)``, so that
@@ -100,8 +103,10 @@ class RayJobs:
         if isinstance(cpus_per_job, bool) or not isinstance(cpus_per_job, (int, float)) or not cpus_per_job > 0:
             raise ValueError(f"cpus_per_job must be a number > 0, got {cpus_per_job!r}")
         self._ray = connect(address, num_cpus=num_cpus, feature="evaluate --ray")
-        # torch in a task uses one thread per reserved CPU: Ray sets OMP_NUM_THREADS so for its workers
-        self._task = self._ray.remote(num_cpus=cpus_per_job, max_retries=0)(_call)
+        # torch in a task uses one thread per reserved CPU: Ray sets OMP_NUM_THREADS so for its workers.
+        # Retries are for a worker or node lost mid-task only (a job's own exception is its value, see _call):
+        # a job depends on its arguments alone and writes nothing but a temporary file, so running it again is safe
+        self._task = self._ray.remote(num_cpus=cpus_per_job, max_retries=TASK_RETRIES)(_call)
         self._stored: dict[int, tuple[Any, Any]] = {}  # id(object) -> (object, its ref): one upload per policy
         self._jobs: list[RayJob] = []
 
