@@ -37,6 +37,11 @@ PPO_SETTINGS = dict(n_steps=128, batch_size=256, n_epochs=4, seed=0, device="cpu
 AMPLITUDE = 0.3  # random actions: 30 % of each truck's limit
 
 
+#: the degraded links of the communication row: docs/communication.md's default-suite setting, plus noise
+DEGRADED_V2V = dict(v2v_delay=0.2, v2v_loss=0.3, v2v_loss_model="gilbert_elliott", v2v_burst_length=5.0,
+                    sensor_noise={"gap": 0.05, "relative_speed": 0.05, "speed": 0.05, "acceleration": 0.05})
+
+
 def median(fn: Callable[[], float], repeats: int) -> float:
     return statistics.median(fn() for _ in range(repeats))
 
@@ -205,6 +210,11 @@ def main(argv: list[str] | None = None) -> None:
                                                    int(301 * scale), 40960, static))  # fmt: skip
     add("platoon vector env, N = 4096 x 10, static feedback's actions, autoresets", rate, "truck-steps/s", cart_vec,
         f"{ends:.1f} episode ends a step")
+    comm_off = rate
+    rate, ends = rate_and_ends(lambda: vector_rate(lambda: gym.make_vec(ENV_ID, num_envs=4096, n_trucks=10, **DEGRADED_V2V),
+                                                   int(301 * scale), 40960, static))  # fmt: skip
+    add("platoon vector env, N = 4096 x 10, static feedback's actions, autoresets, 0.2 s V2V delay, 30 % burst "
+        "loss, sensor noise", rate, "truck-steps/s", cart_vec, f"{rate / comm_off:.2f}x of ideal V2V")
     cart, _ = rate_and_ends(lambda: single_env_rate(lambda: gym.make("CartPole-v1"), steps))
     add("CartPole-v1 single env, random actions, resets", cart, "steps/s")
     for m in (4, 10):

@@ -105,6 +105,7 @@ def test_the_command_line_stops_on_a_signal_with_a_partial_report(tmp_path, sig,
     with open(stderr, "wb") as err:
         process = subprocess.Popen(
             [sys.executable, "-m", "platoon_gym.train.evaluate", "--policies", "acc", "cacc", "--suite", "default",
+             "--seeds", *map(str, range(6)),  # long enough that the signal lands mid-run
              "--no-gif", "--no-progress", "-o", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err,
             preexec_fn=ignore_sigint if background else None, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     _wait_for_episodes(out / "results.jsonl", process, stderr)
@@ -116,6 +117,7 @@ def test_the_command_line_stops_on_a_signal_with_a_partial_report(tmp_path, sig,
         process.wait()
         pytest.fail(f"{sig.name} did not stop the evaluation")
     assert rc == 130, stderr.read_text()[-2000:]
+    assert (out / "report.md").is_file(), stderr.read_text()[-3000:]
     assert "PARTIAL REPORT" in (out / "report.md").read_text()
     meta = json.loads((out / "metrics.json").read_text())
     # acc, cacc and the optimum per case

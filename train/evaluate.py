@@ -23,6 +23,11 @@ the learned policies load, and the figures, each queued once its data is there;
 this process runs the learned policies' batches and takes back whatever the
 worker has not begun when it is free.
 
+``--ray`` runs all of that as Ray tasks (:mod:`train.ray_jobs`): each policy's
+batch of each case group, its sweeps, the animations and the figures, on a
+local Ray instance or, with ``--ray-address``, on a cluster; the report is the
+same, number for number.
+
 The suites (scenarios, orderings, limits, lengths, seeds, sweeps) are data in
 :mod:`train.suites`; ``--suite beyond`` runs the neighbourhood of the case
 beyond the analytic controllers (train/BEYOND_BASELINES.md).
@@ -61,6 +66,8 @@ from platoon_gym.train import report
 from platoon_gym.train.atomic import signals_deferred
 from platoon_gym.train.jobs import Job, Jobs
 from platoon_gym.train.policies import LearnedPolicy, load_policy
+from platoon_gym.train.ray_cluster import MissingExtraError, RayAddressError
+from platoon_gym.train.ray_jobs import RayJobs
 from platoon_gym.train.report import json_safe
 from platoon_gym.train.references import OPTIMUM, add_costs, optimum_records
 from platoon_gym.train.report_folder import check_report_folder, prepare_report_folder
@@ -425,29 +432,47 @@ def evaluate(
     batched: bool = True,
     overwrite: bool = False,
     optimum: bool = True,
+    ray: bool = False,
+    ray_address: str | None = None,
+    ray_num_cpus: int | None = None,
 ) -> Evaluation:
     """Run the suite for every policy, write results.jsonl as it goes and the report at the end
     (also after Ctrl-C, flagged partial). ``on_episode(record)`` is called after each episode.
     ``trust_model_code``: also load model files that would run code (legacy pickles).
     ``optimum``: also the clairvoyant optimum of every case, and each episode's cost relative to it
-    (:mod:`train.references`). ``overwrite``: replace the report in a non-empty ``output`` (:mod:`train.report_folder`; without it
-    such a folder is refused before anything runs).
+    (:mod:`train.references`). ``overwrite``: replace the report in a non-empty ``output``
+    (:mod:`train.report_folder`; without it such a folder is refused before anything runs).
     ``batched``: the cases and sweeps as batches, with the figures, the animations and the analytic
     baselines' sweeps in a second process meanwhile (:mod:`train.jobs`; the default), or one env per
-    case and per frequency, one thing after another, as before batching (the same numbers, slower)."""
+    case and per frequency, one thing after another, as before batching (the same numbers, slower).
+    ``ray`` (implied by ``ray_address``): every job the worker process would take, and the learned policies'
+    batches and sweeps too, as a Ray task (:mod:`train.ray_jobs`): each policy's batch of each case group, its
+    sweeps, animations and figures (drawn on the worker, written here), on a local Ray instance of
+    ``ray_num_cpus`` CPUs (default: all) or on the cluster at ``ray_address`` (``HOST:PORT``,
+    ``ray://HOST:PORT``, ``auto``; an unreachable one is a
+    :class:`~platoon_gym.train.ray_cluster.RayAddressError` within 30 s). The same numbers as without Ray; an
+    initialised Ray is used as it is."""
+    ray = ray or ray_address is not None
+    if ray and not batched:
+        raise ValueError("ray: the Ray tasks run the batches; batched=False (one env per case, here) cannot use Ray")
+    if ray_num_cpus is not None and not ray:
+        raise ValueError("ray_num_cpus is the CPUs of a local Ray instance: give it with ray=True")
+    if ray_num_cpus is not None and (isinstance(ray_num_cpus, bool) or not isinstance(ray_num_cpus, int)
+                                     or ray_num_cpus < 1):
+        raise ValueError(f"ray_num_cpus must be an integer >= 1, got {ray_num_cpus!r}")
     suite_obj = get_suite(suite, seeds, n_trucks)
     check_report_folder(output, overwrite)  # before any work: a refused folder costs nothing
     # the worker starts before any policy loads: it can then be forked (no torch in this process yet)
-    with Jobs(processes=batched) as jobs:
+    with (RayJobs(ray_address, num_cpus=ray_num_cpus) if ray else Jobs(processes=batched)) as jobs:
         result = _evaluate(policies, suite, suite_obj, n_trucks, Path(output), gifs, progress, on_episode, command,
                            batched, jobs, trust_model_code, overwrite, optimum)
-        jobs.close(terminate=result.partial)  # an interrupted run does not wait for the worker's current job
+        jobs.close(terminate=result.partial)  # an interrupted run does not wait for the jobs still running
     return result
 
 
 def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Suite, n_trucks: Sequence[int] | None,
               out: Path, gifs: bool, progress: bool, on_episode: Callable[[dict[str, Any]], None] | None,
-              command: str, batched: bool, jobs: Jobs, trust_model_code: bool, overwrite: bool,
+              command: str, batched: bool, jobs: Jobs | RayJobs, trust_model_code: bool, overwrite: bool,
               optimum: bool) -> Evaluation:
     from tqdm import tqdm
 
@@ -572,9 +597,9 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
     except KeyboardInterrupt:
         result.partial = True
         print("\ninterrupted: writing the report of what is done so far", file=sys.stderr)
+        jobs.stop_worker()  # its current batch is not needed; the report's figures would queue behind it
         # what is done is kept: the sweeps the worker finished (in suite order), none that would still run
-        finished = {key for key, (job, _) in sweeps.items()
-                    if job.done or (job.future is not None and job.future.done())}
+        finished = {key for key, (job, _) in sweeps.items() if job.done}
         result.sweeps, result.errors = {}, []
         for sweep in suite_obj.sweeps:
             for name in loaded:
@@ -582,10 +607,13 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                     collect(sweep, name, *sweeps[(sweep.name, name)])
     finally:
         bar.close()
-        with signals_deferred():  # an interrupt now (also the first) waits for the records to be complete
-            add_costs(result.records)
-            lines = {(r["policy"], r["case"]): json.dumps(json_safe(r)) + "\n" for r in result.records}
-            _in_suite_order(result, position, lines, out / "results.jsonl")
+        try:
+            with signals_deferred():  # an interrupt now (also the first) waits for the records to be complete
+                add_costs(result.records)
+                lines = {(r["policy"], r["case"]): json.dumps(json_safe(r)) + "\n" for r in result.records}
+                _in_suite_order(result, position, lines, out / "results.jsonl")
+        except KeyboardInterrupt:  # delivered after the block: what ran is complete, the report follows
+            result.partial = True
     result.wall_time = time.perf_counter() - start
     if progress:
         print("writing the report (tables, figures, animations) ...", file=sys.stderr)
@@ -708,6 +736,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--trust-model-code", action="store_true",
                         help="also load model files that run code when loaded (a bare SB3 zip, a vecnormalize.pkl): "
                              "only for files whose origin you trust")
+    parser.add_argument("--ray", action="store_true",
+                        help="the batches of the case groups, the sweeps, animations and figures as Ray tasks (needs "
+                             "the ray extra), on a new local Ray instance unless --ray-address is given; the same "
+                             "numbers")
+    parser.add_argument("--ray-address", default=None, metavar="HOST:PORT",
+                        help="run the tasks on the Ray cluster there (HOST:PORT, ray://HOST:PORT or auto; implies --ray)")
+    parser.add_argument("--ray-num-cpus", type=int, default=None, metavar="N",
+                        help="CPUs of the local Ray instance, so tasks at once (default: all)")
     return parser
 
 
@@ -721,8 +757,9 @@ def main(argv: Iterable[str] | None = None) -> int:
         result = evaluate(args.policies, args.suite, seeds=args.seeds, n_trucks=args.n_trucks, output=output,
                           gifs=not args.no_gif, progress=not args.no_progress and sys.stderr.isatty(),
                           trust_model_code=args.trust_model_code, overwrite=args.overwrite,
-                          optimum=not args.no_optimum, command=command)
-    except ValueError as exc:
+                          optimum=not args.no_optimum, ray=args.ray, ray_address=args.ray_address,
+                          ray_num_cpus=args.ray_num_cpus, command=command)
+    except (ValueError, RayAddressError, MissingExtraError) as exc:
         raise SystemExit(f"error: {exc}") from None
     except KeyboardInterrupt:  # before the first episode: nothing to report
         print("interrupted before any episode finished; no report written", file=sys.stderr)

@@ -191,6 +191,26 @@ class Jobs:
                 pending.remove(job)
                 yield job
 
+    def stop_worker(self) -> None:
+        """End the worker now, keeping what it finished; every job it had not finished runs here when asked
+        for. After an interrupt: the worker may be deep in a batch no one needs any more, and the partial
+        report's figures, queued behind it, would wait for it."""
+        if self._pool is None:
+            return
+        for job in self._jobs:
+            future = job.future
+            if not job.done and future is not None and future.done() and not future.cancelled():
+                try:
+                    ok, outcome = future.result()
+                except Exception:  # the transport failed: the job runs here if asked for
+                    continue
+                job.value, job.error = (outcome, None) if ok else (None, outcome)
+                job.done = True
+        self.close(terminate=True)
+        for job in self._jobs:
+            if not job.done:
+                job.future = None
+
     def close(self, terminate: bool = False) -> None:
         """Stop the worker after the job it is running, or (``terminate``: nobody needs that job any more,
         e.g. after an interrupt) at once."""
