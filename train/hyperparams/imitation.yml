@@ -2,7 +2,7 @@
 # pure local policy); sections and keys: train/imitation_recipe.py. An env id's entry is
 # merged over `default` section by section; -params section.key:value overrides one key.
 default:
-  expert:  # the labeller: make_baseline("mpc", ...); why these: train/PRETRAINED_LEARNED.md
+  expert:  # the labeller: make_baseline("mpc", ...); why these: docs/learned_policy.md
     layout: centralised
     horizon: 40
     prediction: hold
