@@ -51,7 +51,8 @@ TOLERANCE = 1e-3  # platoon_gym.metrics.string_stability's default
 
 def ten_truck_sweeps() -> dict[str, dict[str, Any]]:
     """The default suite's sweep platoons at 10 trucks: homogeneous (tau 1 s), and tau rising
-    evenly from 0.4 to 1.2 s (for it even the static feedback's input amplifies: physics)."""
+    evenly from 0.4 to 1.2 s (measured worst pair gains of a and u: static feedback 0.995 and
+    0.999, the local MPC the same, the CACC 0.996 and 1.001)."""
     homogeneous = {**dict(SWEEPS[0].env), "n_trucks": 10}
     ascending = {**dict(SWEEPS[1].env), "n_trucks": 10, "tau": [float(t) for t in np.linspace(0.4, 1.2, 10)]}
     return {"homogeneous_n10": homogeneous, "ascending_n10": ascending}
@@ -219,6 +220,9 @@ def targets(m: dict[str, Any]) -> list[dict[str, Any]]:
         worst = max(s["worst_a"], s["worst_u"])
         rows.append({"target": "string stable, 10-truck homogeneous sine sweep (worst pair gain, a and u)",
                      "value": worst, "goal": f"<= {1 + TOLERANCE:g}", "met": bool(s["stable"])})
+        s = m["sweeps"]["ascending_n10"]
+        rows.append({"target": "string stable, 10-truck ascending-tau sine sweep (worst pair gain, a and u)",
+                     "value": max(s["worst_a"], s["worst_u"]), "goal": f"<= {1 + TOLERANCE:g}", "met": bool(s["stable"])})
     mine = cells(m["records"]["policy"])
     analytic = {name: cells(m["records"][name]) for name in ANALYTIC}
     local = cells(m["records"]["mpc_local"])
