@@ -173,3 +173,10 @@ def test_shipped_policy_loads_without_trust_and_brakes_without_collision():
     case = Case("hard_brake", "descending", "tight", 10, 12)  # a seed the benchmark does not use either
     traj = batch_rollout(policy, n_platoons=1, seeds=[case.seed], **case_env_kwargs(case, 0.1)).episode(0)
     assert not bool(np.asarray(traj.terminated)) and minimum_gap(traj) > 0.0
+
+
+def test_round_estimate_uses_the_rounds_of_the_same_length():
+    dagger = {"n_trucks": [4, 10]}
+    rounds = [{"n_trucks": 4, "seconds": 10.0}, {"n_trucks": 10, "seconds": 300.0}, {"n_trucks": 4, "seconds": 12.0}]
+    assert imitation.round_estimate(rounds, dagger, 3) == 300.0  # round 3 is a 10-truck one, not the last round's 12 s
+    assert imitation.round_estimate(rounds[:1], dagger, 1) == pytest.approx(10.0 * 9 / 3)  # scaled by the followers

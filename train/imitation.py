@@ -241,6 +241,18 @@ def thesis_rms(policy: Any, dt: float) -> dict[str, float]:
     return out
 
 
+def round_estimate(rounds: Sequence[Mapping[str, Any]], dagger: Mapping[str, Any], k: int) -> float:
+    """Seconds round ``k`` will take: the longest earlier round of its platoon length (a
+    10-truck round takes several times a 4-truck one, so the last round is no guide), else
+    the longest earlier round scaled by the length ratio."""
+    lengths = dagger["n_trucks"]
+    n = int(lengths[k % len(lengths)])
+    same = [r["seconds"] for r in rounds if r["n_trucks"] == n]
+    if same:
+        return max(same)
+    return max(r["seconds"] * (n - 1) / (r["n_trucks"] - 1) for r in rounds)
+
+
 def imitate(env_id: str = "PlatoonGym/HeterogeneousEgo-v0", seed: int = 0, log_folder: str | Path = "runs", *,
             recipe_file: str | Path | None = None, overrides: Mapping[str, Mapping[str, Any]] | None = None,
             threads: int = 1, verbose: int = 1, command: Sequence[str] | None = None) -> Path:
@@ -278,7 +290,7 @@ def imitate(env_id: str = "PlatoonGym/HeterogeneousEgo-v0", seed: int = 0, log_f
     try:
         for k in range(int(d["iterations"])):
             round_started = time.perf_counter()
-            if rounds and round_started + rounds[-1]["seconds"] > deadline - rounds[-1]["final_fit_estimate_s"]:
+            if rounds and round_started + round_estimate(rounds, d, k) > deadline - rounds[-1]["final_fit_estimate_s"]:
                 status = f"finished early: the time budget ({d['time_budget_s']:g} s) left no room for round {k}"
                 break
             visited = collect(model.policy, io, recipe, rng, k, env_base)
