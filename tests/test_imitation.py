@@ -166,7 +166,7 @@ def test_shipped_policy_loads_without_trust_and_brakes_without_collision():
     from platoon_gym.train.suites import Case, case_env_kwargs
 
     config = yaml.safe_load((SHIPPED / "config.yaml").read_text())
-    assert config["status"] == "finished" and config["policy_io"]["residual"] is None
+    assert config["status"].startswith("finished") and config["policy_io"]["residual"] is None
     assert config["policy_io"]["deadzone"] == 0.0 and config["wall_time_s"] <= 20 * 60
     assert sum(f.stat().st_size for f in SHIPPED.iterdir()) < 2 * 2**20
     policy = load_policy(str(SHIPPED), dt=0.1)

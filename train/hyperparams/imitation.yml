@@ -3,13 +3,17 @@
 # merged over `default` section by section; -params section.key:value overrides one key.
 default:
   expert:  # the labeller: make_baseline("mpc", ...); why these: docs/learned_policy.md
-    layout: centralised
+    # local, not centralised: a local student sees one row, and the centralised MPC's label
+    # of a row depends on the other followers' errors (it shares a deficit along the string:
+    # one row state, e = +3.6 m behind, is labelled -5 m/s^2 in front and +1.3 at the tail),
+    # so its clone averaged them and fell 40 m behind; fitted loss 0.62 vs 0.012 (m/s^2)^2
+    layout: local
     horizon: 40
     prediction: hold
     margin: 0.5
-    # the env's weights favour smooth inputs over tracking (1, 0.1, 0.01, 0.001); tracking-heavy
-    # weights make the expert's own summed e^2 10-50x lower than the static feedback's in every
-    # saturated cell of the default suite
+    # tracking-heavy weights, not the env's (1, 0.1, 0.01, 0.001): the summed e^2 is what the
+    # targets score; measured on the 4-truck hard brakes of seed 10, summed over orderings:
+    # 955 m^2 (service) and 8333 (tight), static feedback 1597 and 7236
     reward_weights: {spacing_error: 1.0, relative_speed: 0.01, control_effort: 0.001, jerk: 1.0e-4}
   network: {net_arch: [128, 128], activation_fn: tanh, log_std_init: -3.0}
   policy_io: {action_scale: 8.0}
@@ -21,10 +25,10 @@ default:
     duration: 30.0
     dt: 0.1
     time_budget_s: 1080  # 18 min: the issue's 20-minute cap, with room for the save
-  fit:
-    epochs_per_iteration: 3
-    max_steps_per_iteration: 600
-    final_epochs: 20
+  fit:  # 10 passes per round and 80 at the end: with 3 and 20 the loss still fell ~5 % a round
+    epochs_per_iteration: 10
+    max_steps_per_iteration: 3000
+    final_epochs: 80
     batch_size: 2048
     learning_rate: 1.0e-3
     final_learning_rate: 1.0e-5
