@@ -180,3 +180,18 @@ def test_round_estimate_uses_the_rounds_of_the_same_length():
     rounds = [{"n_trucks": 4, "seconds": 10.0}, {"n_trucks": 10, "seconds": 300.0}, {"n_trucks": 4, "seconds": 12.0}]
     assert imitation.round_estimate(rounds, dagger, 3) == 300.0  # round 3 is a 10-truck one, not the last round's 12 s
     assert imitation.round_estimate(rounds[:1], dagger, 1) == pytest.approx(10.0 * 9 / 3)  # scaled by the followers
+
+
+def test_network_input_has_no_subnormal_floats():
+    """Errors decayed to ~1e-39 would be float32 subnormals, on which a forward pass ran 13x slower."""
+    from platoon_gym.train.policy_io import PolicyIO
+
+    io = PolicyIO.from_config({"action": "physical"})
+    obs = np.zeros((5, columns.N_FEATURES))
+    obs[..., columns.TAU], obs[..., columns.H], obs[..., columns.U_MIN], obs[..., columns.U_MAX] = 0.8, 0.5, -4.0, 2.0
+    obs[:, columns.SPACING_ERROR] = [1e-40, -3e-39, 1e-30, 0.2, 0.0]
+    x = io.scale_observation(obs)
+    tiny = np.finfo(np.float32).tiny
+    assert not np.any((x != 0) & (np.abs(x) < tiny))
+    e = x[:, io.columns.index("spacing_error")]
+    assert e[0] == 0.0 and e[1] == 0.0 and e[2] == np.float32(1e-30 / 0.5) and e[3] == np.float32(0.4)

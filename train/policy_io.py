@@ -139,7 +139,9 @@ class PolicyIO:
         obs = np.asarray(observation, dtype=np.float64)[..., self._index]
         if self.obs_scaling == "physical":
             obs = np.clip((obs - self._offset) / self._scale, -OBS_CLIP, OBS_CLIP)
-        return obs.astype(np.float32)
+        # Errors that decay to ~1e-39 in a converged platoon are float32 subnormals, and the
+        # CPU's arithmetic on them made a 576-row forward pass 13x slower (9.2 vs 0.7 ms): flush them.
+        return np.where(np.abs(obs) < np.finfo(np.float32).tiny, 0.0, obs).astype(np.float32)
 
     def env_action(self, network_action: np.ndarray, observation: np.ndarray) -> np.ndarray:
         """The env's normalised action for the network's output and the raw observation."""
