@@ -31,8 +31,8 @@ import numpy as np
 import platoon_gym  # noqa: F401  (registers the ids)
 from platoon_gym.baselines import make_baseline
 
-ENV_ID = "PlatoonGym/Heterogeneous-v0"  # tau drawn per truck at every reset, random order, saturating brake
-EGO_ID = "PlatoonGym/HeterogeneousEgo-v0"
+ENV_ID = "PlatoonGym/Heterogeneous-v1"  # tau drawn per truck at every reset, random order, saturating brake
+EGO_ID = "PlatoonGym/HeterogeneousEgo-v1"
 PPO_SETTINGS = dict(n_steps=128, batch_size=256, n_epochs=4, seed=0, device="cpu", policy_kwargs=dict(net_arch=[64, 64]))
 AMPLITUDE = 0.3  # random actions: 30 % of each truck's limit
 
@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> None:
     rate, resets = rate_and_ends(lambda: single_env_rate(lambda: gym.make(ENV_ID), steps, static))
     add("platoon single env, 4 trucks, static feedback's actions, resets", rate, "steps/s", cart,
         f"{resets:.0f} resets per 1000 steps")
-    add("randomised reset, single env (Heterogeneous-v0)", median(lambda: reset_cost_us(lambda: gym.make(ENV_ID),
+    add("randomised reset, single env (Heterogeneous-v1)", median(lambda: reset_cost_us(lambda: gym.make(ENV_ID),
                                                                                        int(2000 * scale)), repeats),
         "us")  # fmt: skip
     add("batched reset, 128 of 4096 x 10 sub-envs at once, per sub-env", median(lambda: batched_reset_cost_us(128, 20),

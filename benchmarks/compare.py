@@ -30,7 +30,7 @@ import json, sys, time
 import gymnasium as gym
 import numpy as np
 import platoon_gym  # noqa: F401
-ID = "PlatoonGym/Heterogeneous-v0"
+ID = "PlatoonGym/Heterogeneous-v1"
 
 def single(make, steps, amplitude):
     steps = max(1, int(steps))
@@ -65,10 +65,10 @@ def vector(make, steps, per_step, amplitude):
 steps_only = dict(n_trucks=10, duration=1e6, scenario="thesis", scenario_params=None)
 WORKLOADS = {
     "CartPole-v1 single env [steps/s]": lambda s: single(lambda: gym.make("CartPole-v1"), 20000 * s, 0),
-    "single env, Heterogeneous-v0, 4 trucks, random actions, resets [steps/s]":
+    "single env, Heterogeneous-v1, 4 trucks, random actions, resets [steps/s]":
         lambda s: single(lambda: gym.make(ID), 20000 * s, 0.3),
-    "single env, Thesis-v0, random actions, resets [steps/s]":
-        lambda s: single(lambda: gym.make("PlatoonGym/Thesis-v0"), 20000 * s, 0.3),
+    "single env, Thesis-v1, random actions, resets [steps/s]":
+        lambda s: single(lambda: gym.make("PlatoonGym/Thesis-v1"), 20000 * s, 0.3),
     "single env, 10 trucks, random actions, resets [steps/s]":
         lambda s: single(lambda: gym.make(ID, n_trucks=10), 20000 * s, 0.3),
     "CartPole-v1 vector env, N = 4096, random actions [env-steps/s]":

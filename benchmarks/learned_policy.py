@@ -146,7 +146,7 @@ def step_time(make_policy: Callable[[], Any], n_trucks: int, n_platoons: int = 1
     (hard_brake/random/tight, so that saturation and the MPC's soft constraint are in the sample)."""
     import gymnasium as gym
 
-    env = gym.make_vec("PlatoonGym/Heterogeneous-v0", num_envs=n_platoons, n_trucks=n_trucks,
+    env = gym.make_vec("PlatoonGym/Heterogeneous-v1", num_envs=n_platoons, n_trucks=n_trucks,
                        scenario_params={"depth": 6.0, "duration": 3.0, "start": 1.0})
     policy = make_policy()
     obs, _ = env.reset(seed=0)

@@ -5,7 +5,7 @@
 
 One control step is one ``policy.predict(obs, state)`` call on the observation of
 one platoon (the env's step is not timed), over whole episodes of a saturating
-brake (PlatoonGym/Heterogeneous-v0's platoon: tau drawn in [0.4, 1.2] s in random
+brake (PlatoonGym/Heterogeneous-v1's platoon: tau drawn in [0.4, 1.2] s in random
 order, limits +1.3/-4 m/s^2, a 3 m/s^2 brake of 3 s; 30 s at dt = 0.1 s), one
 episode per seed, so the steps where the brake and the soft gap constraint make
 OSQP iterate longer are in the sample. A policy is built per seed and its first
@@ -38,7 +38,7 @@ from platoon_gym.optimum import clairvoyant_optimum, episode_cost
 from platoon_gym.rollout import rollout
 from platoon_gym.train.suites import Case, case_env_kwargs
 
-ENV_ID = "PlatoonGym/Heterogeneous-v0"
+ENV_ID = "PlatoonGym/Heterogeneous-v1"
 #: the cases of the MPC's report: the quality target's case first
 CASES = (Case("hard_brake", "ascending", "tight", 4, 1), Case("hard_brake", "random", "tight", 4, 0),
          Case("emergency_brake", "descending_even_h0.3", "weak_followers", 4, 0))

@@ -16,7 +16,7 @@ its number of steps; ``episode(i)`` cuts the padding off, and the metrics of
 every row ran the same number of steps).
 
     per_env, seeds = grid(order=["ascending", "descending"], u_max=[1.0, 2.0], seed=range(10))
-    result = batch_rollout(make_baseline("static_feedback"), env_id="PlatoonGym/Heterogeneous-v0",
+    result = batch_rollout(make_baseline("static_feedback"), env_id="PlatoonGym/Heterogeneous-v1",
                            per_env_kwargs=per_env, seeds=seeds)
 """
 

@@ -141,7 +141,7 @@ class PlatoonEnv(gym.Env):
 
     >>> import gymnasium as gym
     >>> import platoon_gym
-    >>> env = gym.make("PlatoonGym/Thesis-v0")
+    >>> env = gym.make("PlatoonGym/Thesis-v1")
     >>> obs, info = env.reset(seed=0)
     >>> obs.shape
     (3, 15)
@@ -151,6 +151,10 @@ class PlatoonEnv(gym.Env):
 
     ## Version History
 
+    * v1: the observation gains the predecessor's tau and u_min and the age of its last V2V
+      message (12 columns); V2V delay, packet loss (Bernoulli, Gilbert-Elliott) and sensor
+      noise (off by default: the ideal V2V of v0); an optional ``energy`` reward term;
+      tighter validation (tau, poles, input limits, huge or non-real values).
     * v0: initial release.
     """
 

@@ -217,7 +217,7 @@ def empirical_string_gain(
     Args:
         env: PlatoonEnv keyword arguments (a mapping; it must not set scenario,
             scenario_params or duration), or a callable that builds an env from
-            keyword overrides, e.g. ``functools.partial(gym.make, "PlatoonGym/Thesis-v0")``.
+            keyword overrides, e.g. ``functools.partial(gym.make, "PlatoonGym/Thesis-v1")``.
         policy: anything with SB3's ``predict``; built for the env's dt.
         omegas: excitation frequencies in rad/s (> 0).
         amplitude: disturbance amplitude [m/s^2] (> 0); keep it small enough that

@@ -74,7 +74,7 @@ are ignored with a warning, as PettingZoo's API test passes its own.
 ## Example
 
 >>> from platoon_gym.multi_agent import parallel_env
->>> env = parallel_env(env_id="PlatoonGym/Thesis-v0")
+>>> env = parallel_env(env_id="PlatoonGym/Thesis-v1")
 >>> obs, infos = env.reset(seed=0)
 >>> env.agents
 ['truck_2', 'truck_3', 'truck_4']

@@ -51,10 +51,10 @@ HETEROGENEOUS: dict[str, Any] = dict(
 )
 
 ENV_IDS: dict[str, dict[str, Any]] = {
-    f"{NAMESPACE}/Thesis-v0": THESIS,
-    f"{NAMESPACE}/ThesisEgo-v0": {**THESIS, "control": "ego", "ego": "random", "follower_baseline": "cacc"},
-    f"{NAMESPACE}/Heterogeneous-v0": HETEROGENEOUS,
-    f"{NAMESPACE}/HeterogeneousEgo-v0": {**HETEROGENEOUS, "control": "ego", "ego": "random"},
+    f"{NAMESPACE}/Thesis-v1": THESIS,
+    f"{NAMESPACE}/ThesisEgo-v1": {**THESIS, "control": "ego", "ego": "random", "follower_baseline": "cacc"},
+    f"{NAMESPACE}/Heterogeneous-v1": HETEROGENEOUS,
+    f"{NAMESPACE}/HeterogeneousEgo-v1": {**HETEROGENEOUS, "control": "ego", "ego": "random"},
 }
 
 

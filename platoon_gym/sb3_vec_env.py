@@ -2,7 +2,7 @@
 ``train`` extra: stable-baselines3; ``import platoon_gym`` does not).
 
     from platoon_gym.sb3_vec_env import PlatoonSB3VecEnv
-    venv = PlatoonSB3VecEnv(8, env_id="PlatoonGym/Heterogeneous-v0")
+    venv = PlatoonSB3VecEnv(8, env_id="PlatoonGym/Heterogeneous-v1")
     PPO("MlpPolicy", venv).learn(100_000)
 
 PPO, SAC and TD3 then train on N platoons stepped in one call, with no

@@ -1,6 +1,6 @@
 """The native vector env: N platoons stepped in one call on one shared batch.
 
-``gym.make_vec("PlatoonGym/Heterogeneous-v0", num_envs=N)`` (every platoon id
+``gym.make_vec("PlatoonGym/Heterogeneous-v1", num_envs=N)`` (every platoon id
 registers this class as its ``vector_entry_point``) returns a
 :class:`PlatoonVectorEnv`: one :class:`~platoon_gym.task.PlatoonTask` of N
 rows, so there is no copy of the physics, of the observation or of the reward:

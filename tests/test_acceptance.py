@@ -20,7 +20,7 @@ TABLE_MIN_SPEED = np.array([18.931, 19.055, 19.099, 19.137])
 
 @pytest.fixture(scope="module")
 def thesis_cacc_run():
-    env = gym.make("PlatoonGym/Thesis-v0", dt=0.01)
+    env = gym.make("PlatoonGym/Thesis-v1", dt=0.01)
     return rollout(env, make_baseline("cacc", dt=0.01), seed=0, label="cacc")
 
 
@@ -64,7 +64,7 @@ def test_cacc_error_shrinks_with_dt():
     """Trucks 3-4 are exactly error-free in continuous time; sampled, O(dt)."""
     peaks = []
     for dt in (0.1, 0.05, 0.025):
-        traj = rollout(gym.make("PlatoonGym/Thesis-v0", dt=dt), make_baseline("cacc", dt=dt), seed=0)
+        traj = rollout(gym.make("PlatoonGym/Thesis-v1", dt=dt), make_baseline("cacc", dt=dt), seed=0)
         peaks.append(np.max(np.abs(traj.spacing_error[:, 2:])))
     ratios = np.array(peaks[:-1]) / np.array(peaks[1:])
     assert np.all((ratios > 1.7) & (ratios < 2.3)), (peaks, ratios)  # first order: halving dt halves it
@@ -77,7 +77,7 @@ HETEROGENEOUS_TAU = [0.5, 1.2, 0.4, 0.9, 0.7, 1.1]
 def test_unsaturated_static_controller_keeps_errors_order_dt(order):
     peaks = []
     for dt in (0.1, 0.05):
-        env = gym.make("PlatoonGym/Thesis-v0", n_trucks=6, tau=HETEROGENEOUS_TAU, order=order, u_max=100.0, dt=dt)
+        env = gym.make("PlatoonGym/Thesis-v1", n_trucks=6, tau=HETEROGENEOUS_TAU, order=order, u_max=100.0, dt=dt)
         traj = rollout(env, make_baseline("static_feedback"), seed=1)
         assert metrics.saturation_fraction(traj)[1:].max() == 0.0
         peaks.append(np.max(metrics.spacing_error_peak(traj)[1:]))
@@ -94,7 +94,7 @@ FOLLOWERS_ONLY = dict(n_trucks=6, tau=HETEROGENEOUS_TAU, order_scope="followers"
 
 
 def run_static(order: str, u_max: float):
-    env = gym.make("PlatoonGym/Thesis-v0", order=order, u_max=u_max, **FOLLOWERS_ONLY)
+    env = gym.make("PlatoonGym/Thesis-v1", order=order, u_max=u_max, **FOLLOWERS_ONLY)
     return rollout(env, make_baseline("static"), seed=0)
 
 

@@ -88,7 +88,7 @@ def test_a_delayed_run_equals_the_ideal_platoon_fed_the_delayed_messages_by_hand
 
 def _links(n_envs: int, n_steps: int, **kwargs) -> np.ndarray:
     """delivered flags (steps, envs, followers) of a vector env run without resets."""
-    venv = gym.make_vec("PlatoonGym/Thesis-v0", num_envs=n_envs, vectorization_mode="vector_entry_point",
+    venv = gym.make_vec("PlatoonGym/Thesis-v1", num_envs=n_envs, vectorization_mode="vector_entry_point",
                         n_trucks=10, duration=n_steps * 0.1 + 1.0, scenario="thesis", **kwargs)
     venv.reset(seed=11)
     flags = []
@@ -202,7 +202,7 @@ def test_lossy_noisy_runs_are_seeded_and_a_batch_equals_single_envs():
     b = rollout(PlatoonEnv(**kwargs), cacc, seed=3)
     c = rollout(PlatoonEnv(**kwargs), cacc, seed=4)
     assert a.position.tobytes() == b.position.tobytes() and a.position.tobytes() != c.position.tobytes()
-    venv = gym.make_vec("PlatoonGym/Thesis-v0", num_envs=3, vectorization_mode="vector_entry_point", **kwargs)
+    venv = gym.make_vec("PlatoonGym/Thesis-v1", num_envs=3, vectorization_mode="vector_entry_point", **kwargs)
     obs, _ = venv.reset(seed=[3, 4, 5])
     singles = [PlatoonEnv(**kwargs) for _ in range(3)]
     single_obs = [env.reset(seed=s)[0] for env, s in zip(singles, (3, 4, 5))]

@@ -57,7 +57,7 @@ def leader_reference(tau: float, h: float, v_ref: float, w_of_t, breakpoints, t_
 
 @pytest.mark.parametrize("dt", [0.01, 0.1, 0.3, 0.7, 1.3])  # 0.3, 0.7, 1.3 put t = 2 s inside a step
 def test_leader_trajectory_is_exact_at_any_dt(dt):
-    env = gym.make("PlatoonGym/Thesis-v0", dt=dt, duration=12.0).unwrapped
+    env = gym.make("PlatoonGym/Thesis-v1", dt=dt, duration=12.0).unwrapped
     _, info = env.reset(seed=0)
     rows = [[0.0, info["speed"][0], info["acceleration"][0]]]
     u1 = [0.0]
@@ -76,7 +76,7 @@ def test_leader_trajectory_is_exact_at_any_dt(dt):
 
 def test_leader_speed_matches_reference_for_heterogeneous_gains():
     stop_and_go = dict(depth=0.5, period=3.3, cycles=1, start=0.4)
-    env = gym.make("PlatoonGym/Thesis-v0", tau=[0.4, 1, 1, 1], h=[0.8, 0.5, 0.5, 0.5], dt=0.25, duration=10.0,
+    env = gym.make("PlatoonGym/Thesis-v1", tau=[0.4, 1, 1, 1], h=[0.8, 0.5, 0.5, 0.5], dt=0.25, duration=10.0,
                    scenario="stop_and_go", scenario_params=stop_and_go).unwrapped  # fmt: skip
     env.reset(seed=0)
     speeds = [20.0]
@@ -103,7 +103,7 @@ def test_leader_poles_anywhere():
 
 
 def test_follower_saturation_clips_the_applied_input():
-    env = gym.make("PlatoonGym/Thesis-v0", u_max=[5, 1.0, 2.0, 3.0], u_min=[-5, -1.5, -2.5, -0.5]).unwrapped
+    env = gym.make("PlatoonGym/Thesis-v1", u_max=[5, 1.0, 2.0, 3.0], u_min=[-5, -1.5, -2.5, -0.5]).unwrapped
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([2.0, -3.0, 0.5]))  # demands beyond the limits
     np.testing.assert_allclose(info["u_commanded"][1:], [2.0, -7.5, 1.5])
@@ -113,7 +113,7 @@ def test_follower_saturation_clips_the_applied_input():
 
 @pytest.mark.parametrize("mode", ["total", "controller"])
 def test_saturated_leader_stays_within_its_limits(mode):
-    env = gym.make("PlatoonGym/Thesis-v0", u_max=0.5, leader_saturation=mode).unwrapped
+    env = gym.make("PlatoonGym/Thesis-v1", u_max=0.5, leader_saturation=mode).unwrapped
     env.reset(seed=0)
     drives = []  # the saturated part of the leader's input
     for _ in range(300):
@@ -131,7 +131,7 @@ def test_wound_up_leader_is_flagged_not_overflowed():
     # tau_1 = 0.1 makes the default gains non-minimum-phase (docs/model.md section 3):
     # the leader wants u_1 ~ 20 m/s^2; a 2 m/s^2 limit lets its controller wind up.
     with pytest.warns(UserWarning, match="right-half-plane zero"):
-        env = gym.make("PlatoonGym/Thesis-v0", tau=[0.1, 1, 1, 1], u_max=2.0)
+        env = gym.make("PlatoonGym/Thesis-v1", tau=[0.1, 1, 1, 1], u_max=2.0)
         env.reset(seed=0)
     with np.errstate(all="raise"):  # no overflow anywhere on the way
         for _ in range(300):

@@ -284,8 +284,8 @@ def test_the_energy_reward_term_is_the_drive_energy_of_each_step():
     from platoon_gym.baselines import make_baseline
     from platoon_gym.energy import tractive_power
 
-    weighted = gym.make("PlatoonGym/Heterogeneous-v0", reward_weights={"energy": 0.5})
-    plain = gym.make("PlatoonGym/Heterogeneous-v0")
+    weighted = gym.make("PlatoonGym/Heterogeneous-v1", reward_weights={"energy": 0.5})
+    plain = gym.make("PlatoonGym/Heterogeneous-v1")
     policy = make_baseline("static_feedback")
     obs, _ = weighted.reset(seed=1)
     plain.reset(seed=1)

@@ -77,8 +77,8 @@ def test_same_seed_same_trajectory_bit_for_bit(env_id):
 
 
 def test_different_seeds_draw_different_platoons():
-    a = gym.make("PlatoonGym/Heterogeneous-v0").reset(seed=1)[1]["tau"]
-    b = gym.make("PlatoonGym/Heterogeneous-v0").reset(seed=2)[1]["tau"]
+    a = gym.make("PlatoonGym/Heterogeneous-v1").reset(seed=1)[1]["tau"]
+    b = gym.make("PlatoonGym/Heterogeneous-v1").reset(seed=2)[1]["tau"]
     assert not np.array_equal(a, b)
 
 
@@ -97,7 +97,7 @@ def test_pickle_round_trip_continues_identically(env_id):
 
 
 def test_every_parameter_overridable_through_make():
-    env = gym.make("PlatoonGym/Thesis-v0", n_trucks=6, tau=[0.5, 0.6, 0.7, 0.8, 0.9, 1.0], h=0.8, r=5.0, L=12.0,
+    env = gym.make("PlatoonGym/Thesis-v1", n_trucks=6, tau=[0.5, 0.6, 0.7, 0.8, 0.9, 1.0], h=0.8, r=5.0, L=12.0,
                    u_max=2.0, u_min=-6.0, order="descending", dt=0.05, duration=3.0, scenario="sinusoid",
                    scenario_params={"amplitude": 0.5, "frequency": 0.2})  # fmt: skip
     obs, info = env.reset(seed=0)
@@ -117,19 +117,19 @@ def test_every_parameter_overridable_through_make():
     "order,expected", [("ascending", [0.2, 0.4, 0.6, 0.8]), ("descending", [0.8, 0.6, 0.4, 0.2])]
 )
 def test_tau_orderings(order, expected):
-    info = gym.make("PlatoonGym/Thesis-v0", tau=[0.6, 0.2, 0.8, 0.4], u_max=[1, 2, 3, 4], order=order).reset(seed=0)[1]
+    info = gym.make("PlatoonGym/Thesis-v1", tau=[0.6, 0.2, 0.8, 0.4], u_max=[1, 2, 3, 4], order=order).reset(seed=0)[1]
     np.testing.assert_array_equal(info["tau"], expected)
     # every per-truck parameter travels with its truck
     np.testing.assert_array_equal(info["u_max"], [{0.6: 1, 0.2: 2, 0.8: 3, 0.4: 4}[t] for t in expected])
 
 
 def test_followers_only_ordering_keeps_the_leader():
-    info = gym.make("PlatoonGym/Thesis-v0", tau=[0.6, 0.2, 0.8, 0.4], order="ascending", order_scope="followers").reset(seed=0)[1]
+    info = gym.make("PlatoonGym/Thesis-v1", tau=[0.6, 0.2, 0.8, 0.4], order="ascending", order_scope="followers").reset(seed=0)[1]
     np.testing.assert_array_equal(info["tau"], [0.6, 0.2, 0.4, 0.8])
 
 
 def test_random_order_is_a_seeded_permutation():
-    make = lambda: gym.make("PlatoonGym/Thesis-v0", tau=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], n_trucks=6, order="random")  # noqa: E731
+    make = lambda: gym.make("PlatoonGym/Thesis-v1", tau=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], n_trucks=6, order="random")  # noqa: E731
     draws = [tuple(make().reset(seed=s)[1]["tau"]) for s in range(6)]
     assert all(sorted(d) == [0.1, 0.2, 0.3, 0.4, 0.5, 0.6] for d in draws)
     assert len(set(draws)) > 1
@@ -137,7 +137,7 @@ def test_random_order_is_a_seeded_permutation():
 
 
 def test_randomized_parameters_within_ranges_and_in_info_and_unwrapped():
-    env = gym.make("PlatoonGym/Thesis-v0", randomize={"tau": (0.3, 0.9), "h": (0.4, 0.7), "u_max": (1.0, 2.0)})
+    env = gym.make("PlatoonGym/Thesis-v1", randomize={"tau": (0.3, 0.9), "h": (0.4, 0.7), "u_max": (1.0, 2.0)})
     _, info = env.reset(seed=11)
     assert np.all((info["tau"] >= 0.3) & (info["tau"] <= 0.9))
     assert np.all((info["h"] >= 0.4) & (info["h"] <= 0.7))
@@ -146,7 +146,7 @@ def test_randomized_parameters_within_ranges_and_in_info_and_unwrapped():
 
 
 def test_scenario_by_reset_options_for_one_episode():
-    env = gym.make("PlatoonGym/Thesis-v0")
+    env = gym.make("PlatoonGym/Thesis-v1")
     env.reset(seed=0, options={"scenario": "step", "scenario_params": {"magnitude": 0.5, "start": 0.0}})
     assert env.step(np.zeros(3))[4]["disturbance"] == 0.5
     env.reset(seed=0)
@@ -154,7 +154,7 @@ def test_scenario_by_reset_options_for_one_episode():
 
 
 def test_collision_terminates_with_penalty():
-    env = gym.make("PlatoonGym/Thesis-v0", u_max=5.0)
+    env = gym.make("PlatoonGym/Thesis-v1", u_max=5.0)
     env.reset(seed=0)
     for _ in range(200):
         _, reward, terminated, truncated, info = env.step(np.array([0.0, 1.0, 0.0]))  # truck 3 rams truck 2
@@ -167,7 +167,7 @@ def test_collision_terminates_with_penalty():
 def test_reward_is_weighted_sum_of_named_terms():
     weights = {"spacing_error": 2.0, "relative_speed": 0.0, "control_effort": 3.0, "jerk": 0.5, "energy": 0.01,
                "collision": 7.0}
-    env = gym.make("PlatoonGym/Thesis-v0", reward_weights=weights)
+    env = gym.make("PlatoonGym/Thesis-v1", reward_weights=weights)
     env.reset(seed=0)
     for _ in range(5):
         _, reward, _, _, info = env.step(np.array([0.1, -0.2, 0.05]))
@@ -179,14 +179,14 @@ def test_reward_is_weighted_sum_of_named_terms():
 
 
 def test_info_holds_per_truck_arrays_leader_first():
-    _, info = gym.make("PlatoonGym/Heterogeneous-v0").reset(seed=0)
+    _, info = gym.make("PlatoonGym/Heterogeneous-v1").reset(seed=0)
     for key in ("gap", "spacing_error", "speed", "acceleration", "u_commanded", "u_applied", "tau", "h", "r", "L", "u_min", "u_max"):
         assert np.shape(info[key]) == (4,), key
     assert info["gap"][0] == np.inf and info["time"] == 0.0
 
 
 def test_ego_mode_controls_one_follower():
-    env = gym.make("PlatoonGym/HeterogeneousEgo-v0")
+    env = gym.make("PlatoonGym/HeterogeneousEgo-v1")
     obs, info = env.reset(seed=4)
     assert obs.shape == (1, N_FEATURES) and env.action_space.shape == (1,)
     ego = info["ego"]
@@ -234,17 +234,17 @@ def test_ego_mode_controls_one_follower():
 )
 def test_bad_constructor_arguments_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
-        gym.make("PlatoonGym/Thesis-v0", **kwargs)
+        gym.make("PlatoonGym/Thesis-v1", **kwargs)
 
 
 def test_unknown_kwarg_rejected():
     with pytest.raises(TypeError, match="tau_max"):
-        gym.make("PlatoonGym/Thesis-v0", tau_max=2.0)
+        gym.make("PlatoonGym/Thesis-v1", tau_max=2.0)
 
 
 @pytest.mark.parametrize("action", [np.array([np.nan, 0, 0]), np.array([0, np.inf, 0])])
 def test_non_finite_actions_rejected(action):
-    env = gym.make("PlatoonGym/Thesis-v0")
+    env = gym.make("PlatoonGym/Thesis-v1")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action must be finite"):
         env.step(action)
@@ -252,7 +252,7 @@ def test_non_finite_actions_rejected(action):
 
 @pytest.mark.parametrize("action", [np.zeros(2), np.zeros((3, 2)), "fast"])
 def test_wrong_shaped_actions_rejected(action):
-    env = gym.make("PlatoonGym/Thesis-v0")
+    env = gym.make("PlatoonGym/Thesis-v1")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):
         env.step(action)
@@ -260,11 +260,11 @@ def test_wrong_shaped_actions_rejected(action):
 
 def test_step_before_reset_rejected():
     with pytest.raises(RuntimeError, match="reset"):
-        gym.make("PlatoonGym/Thesis-v0", disable_env_checker=True).unwrapped.step(np.zeros(3))
+        gym.make("PlatoonGym/Thesis-v1", disable_env_checker=True).unwrapped.step(np.zeros(3))
 
 
 def test_bad_reset_options_rejected():
-    env = gym.make("PlatoonGym/Thesis-v0")
+    env = gym.make("PlatoonGym/Thesis-v1")
     with pytest.raises(ValueError, match="sceanrio"):
         env.reset(options={"sceanrio": "brake"})
     with pytest.raises(ValueError, match="unknown scenario"):
@@ -272,7 +272,7 @@ def test_bad_reset_options_rejected():
 
 
 def test_extreme_actions_never_produce_nan():
-    env = gym.make("PlatoonGym/Heterogeneous-v0", duration=60.0)
+    env = gym.make("PlatoonGym/Heterogeneous-v1", duration=60.0)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     for _ in range(600):

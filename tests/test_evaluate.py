@@ -308,10 +308,10 @@ def test_beyond_rows_are_the_write_ups_platoons():
 
     target = dict(n_trucks=4, tau=list(np.linspace(1.2, 0.4, 4)), h=0.3, u_max=1.3, u_min=[-7, -2.5, -2.5, -2.5],
                   scenario="brake", scenario_params=dict(depth=7.0, duration=3.0, start=1.0))
-    direct = episode_metrics(rollout(gym.make("PlatoonGym/Thesis-v0", **target), static, seed=0))
+    direct = episode_metrics(rollout(gym.make("PlatoonGym/Thesis-v1", **target), static, seed=0))
     assert _same_episode(_fresh(only("A"), "static_feedback", 0.1), direct)
     assert direct["collided"]  # the write-up's point: static feedback collides on the target
-    thesis_v0 = episode_metrics(rollout(gym.make("PlatoonGym/Thesis-v0"), static, seed=0))
+    thesis_v0 = episode_metrics(rollout(gym.make("PlatoonGym/Thesis-v1"), static, seed=0))
     assert _same_episode(_fresh(only("L"), "static_feedback", 0.1), thesis_v0)
     # row M: brakes 10-20 s into 40 s episodes
     for case in suites.group_cases(suites.get_suite("beyond_tables"), rows["M"]):

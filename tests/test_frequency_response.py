@@ -117,7 +117,7 @@ def test_unsettled_runs_are_flagged_and_extended():
 def test_env_factory_and_mapping_agree():
     policy = make_baseline("static_feedback", dt=0.1)
     by_kwargs = empirical_string_gain({"n_trucks": 4}, policy, [1.0], settle_time=15.0, n_periods=2)
-    by_factory = empirical_string_gain(functools.partial(gym.make, "PlatoonGym/Thesis-v0"), policy, [1.0],
+    by_factory = empirical_string_gain(functools.partial(gym.make, "PlatoonGym/Thesis-v1"), policy, [1.0],
                                        settle_time=15.0, n_periods=2)
     np.testing.assert_allclose(by_kwargs.a_ratio, by_factory.a_ratio, rtol=1e-12)
     assert by_kwargs.to_dict()["pairs"] == [[1, 2], [2, 3], [3, 4]]

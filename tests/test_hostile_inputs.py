@@ -15,7 +15,7 @@ import pytest
 import platoon_gym  # registers the ids
 from platoon_gym.actions import ACTION_BOUND
 
-THESIS, HETEROGENEOUS = "PlatoonGym/Thesis-v0", "PlatoonGym/Heterogeneous-v0"
+THESIS, HETEROGENEOUS = "PlatoonGym/Thesis-v1", "PlatoonGym/Heterogeneous-v1"
 TAU_RANGE = r"tau must be a finite number in \[0\.05, 100\] \[s\]"
 #: the shortest driveline lag a reset may draw: the schema's lower bound of tau
 TAU_MIN = 0.05
@@ -43,14 +43,14 @@ def steps_finite(env: gym.Env, action: np.ndarray, n: int = 300) -> list[dict]:
 
 @pytest.mark.parametrize("tau", [1e-9, 1e-3])
 def test_make_with_tiny_tau_names_tau_and_its_range(tau):
-    """gym.make("PlatoonGym/Thesis-v0", tau=1e-9) (and 1e-3) gave -inf observations and a
+    """gym.make("PlatoonGym/Thesis-v1", tau=1e-9) (and 1e-3) gave -inf observations and a
     leader going from 20 to 170 m/s; now it is refused at make."""
     with pytest.raises(ValueError, match=TAU_RANGE):
         gym.make(THESIS, tau=tau)
 
 
 def test_randomized_tiny_tau_names_randomize_tau_and_its_range():
-    """gym.make("PlatoonGym/Thesis-v0", randomize={"tau": (1e-9, 1e-8)})."""
+    """gym.make("PlatoonGym/Thesis-v1", randomize={"tau": (1e-9, 1e-8)})."""
     with pytest.raises(ValueError, match=r"randomize\['tau'\] must be a finite number in \[0\.05, 100\]"):
         gym.make(THESIS, randomize={"tau": (1e-9, 1e-8)})
 
@@ -61,7 +61,7 @@ def test_randomized_tiny_tau_names_randomize_tau_and_its_range():
      ({"randomize": {"tau": (1e-9, 1e-8)}}, r"randomize\['tau'\] must be a finite number in \[0\.05, 100\]")],
 )  # fmt: skip
 def test_vector_env_with_tiny_tau_names_tau_and_its_range(kwargs, message):
-    """gym.make_vec("PlatoonGym/Thesis-v0", num_envs=2, vectorization_mode="vector_entry_point", tau=1e-9)."""
+    """gym.make_vec("PlatoonGym/Thesis-v1", num_envs=2, vectorization_mode="vector_entry_point", tau=1e-9)."""
     with pytest.raises(ValueError, match=message):
         make_vec(**kwargs)
 
@@ -95,7 +95,7 @@ POLES_RANGE = r"leader_poles must be stable, real part <= -0\.001 rad/s, with \|
      ("abc", r"leader_poles must be a sequence of 3 numbers")],
 )  # fmt: skip
 def test_bad_leader_poles_name_leader_poles(poles, message):
-    """gym.make("PlatoonGym/Thesis-v0", leader_poles=...) with (-1e6,)*3, (0,0,0), None, 'abc'."""
+    """gym.make("PlatoonGym/Thesis-v1", leader_poles=...) with (-1e6,)*3, (0,0,0), None, 'abc'."""
     with pytest.raises(ValueError, match=message):
         gym.make(THESIS, leader_poles=poles)
 
@@ -104,13 +104,13 @@ def test_bad_leader_poles_name_leader_poles(poles, message):
 
 
 def test_explicit_tau_conflicts_loudly_with_the_registered_randomisation():
-    """gym.make("PlatoonGym/Heterogeneous-v0", tau=0.5): the id draws tau, so which should win?"""
+    """gym.make("PlatoonGym/Heterogeneous-v1", tau=0.5): the id draws tau, so which should win?"""
     with pytest.raises(ValueError, match=r"tau given a value and also randomised .*randomize=\{\} for none"):
         gym.make(HETEROGENEOUS, tau=0.5)
 
 
 def test_explicit_tau_with_randomisation_switched_off_is_that_tau_for_every_truck():
-    """gym.make("PlatoonGym/Heterogeneous-v0", tau=0.5, randomize={})."""
+    """gym.make("PlatoonGym/Heterogeneous-v1", tau=0.5, randomize={})."""
     env = gym.make(HETEROGENEOUS, tau=0.5, randomize={})
     for seed in range(3):
         _, info = env.reset(seed=seed)
@@ -124,7 +124,7 @@ HUGE_ACTIONS = [2.6e38, float(np.finfo(np.float32).max), 1e308, -1e308]
 
 
 @pytest.mark.parametrize("value", HUGE_ACTIONS)
-@pytest.mark.parametrize("env_id", [THESIS, HETEROGENEOUS, "PlatoonGym/ThesisEgo-v0"])
+@pytest.mark.parametrize("env_id", [THESIS, HETEROGENEOUS, "PlatoonGym/ThesisEgo-v1"])
 def test_huge_finite_actions_saturate_with_finite_observation_and_reward(env_id, value):
     """env.step(np.full(n, a)) for a in 2.6e38, float32 max, 1e308, -1e308: the documented
     behaviour (platoon_gym.actions) is saturation, the demand recorded at ACTION_BOUND x the limit."""
@@ -156,13 +156,13 @@ def test_huge_finite_actions_in_the_vector_env_saturate(value):
 
 
 def test_huge_reward_weight_names_reward_weights_and_its_range():
-    """gym.make("PlatoonGym/Thesis-v0", reward_weights={"spacing_error": 1e308})."""
+    """gym.make("PlatoonGym/Thesis-v1", reward_weights={"spacing_error": 1e308})."""
     with pytest.raises(ValueError, match=r"reward_weights\['spacing_error'\] must be a finite number in \[0, 1e\+06\]"):
         gym.make(THESIS, reward_weights={"spacing_error": 1e308})
 
 
 def test_huge_duration_names_duration_and_its_range():
-    """gym.make("PlatoonGym/Thesis-v0", duration=1e300)."""
+    """gym.make("PlatoonGym/Thesis-v1", duration=1e300)."""
     with pytest.raises(ValueError, match=r"duration must be a finite number in \(0, 1e\+07\] \[s\]"):
         gym.make(THESIS, duration=1e300)
 
@@ -171,7 +171,7 @@ START_RANGE = r"scenario parameter start must be a finite number in \[0, 1e\+07\
 
 
 def test_huge_brake_start_at_make_names_start_and_its_range():
-    """gym.make("PlatoonGym/Thesis-v0", scenario="brake", scenario_params={"start": 1e308})."""
+    """gym.make("PlatoonGym/Thesis-v1", scenario="brake", scenario_params={"start": 1e308})."""
     with pytest.raises(ValueError, match=START_RANGE):
         gym.make(THESIS, scenario="brake", scenario_params={"start": 1e308})
 
@@ -190,7 +190,7 @@ def test_huge_brake_start_in_reset_options_names_start_and_leaves_the_env_usable
 
 
 def test_text_brake_depth_names_depth_and_its_range():
-    """gym.make("PlatoonGym/Thesis-v0", scenario="brake", scenario_params={"depth": "abc"})."""
+    """gym.make("PlatoonGym/Thesis-v1", scenario="brake", scenario_params={"depth": "abc"})."""
     with pytest.raises(ValueError, match=r"scenario parameter depth must be a finite number in \(0, 50\] .*'abc'"):
         gym.make(THESIS, scenario="brake", scenario_params={"depth": "abc"})
 
@@ -224,7 +224,7 @@ def test_stop_and_go_cycles_error_gives_the_range_cycles_really_has():
 
 
 def test_per_env_kwargs_of_strings_names_per_env_kwargs():
-    """gym.make_vec("PlatoonGym/Thesis-v0", num_envs=2, vectorization_mode="vector_entry_point",
+    """gym.make_vec("PlatoonGym/Thesis-v1", num_envs=2, vectorization_mode="vector_entry_point",
     per_env_kwargs=["a", "b"])."""
     with pytest.raises(ValueError, match=r"per_env_kwargs\[0\] must be a dict of PlatoonEnv arguments"):
         make_vec(per_env_kwargs=["a", "b"])
@@ -251,7 +251,7 @@ def test_a_bad_sub_env_argument_names_its_entry(entry, error, message):
 
 
 def test_a_failed_first_reset_through_make_leaves_the_env_usable():
-    """e = gym.make("PlatoonGym/Thesis-v0"); e.reset(seed=0, options={"scenario": "nope"}) raises;
+    """e = gym.make("PlatoonGym/Thesis-v1"); e.reset(seed=0, options={"scenario": "nope"}) raises;
     then e.reset(seed=0); e.step(np.zeros(3)) crashed in Gymnasium's PassiveEnvChecker with
     "cannot unpack non-iterable NoneType" (it records its one reset check before the reset
     has returned). The ids are registered without it (platoon_gym.registration)."""

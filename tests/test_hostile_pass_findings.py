@@ -48,7 +48,7 @@ def test_a_fraction_v_ref_drives_the_same_episode_as_its_float():
 
 @pytest.fixture
 def sb3_vec():
-    return PlatoonSB3VecEnv(2, env_id="PlatoonGym/Thesis-v0")
+    return PlatoonSB3VecEnv(2, env_id="PlatoonGym/Thesis-v1")
 
 
 @pytest.mark.parametrize("actions, message", [
@@ -70,7 +70,7 @@ def test_sb3_vec_env_takes_flat_actions_of_the_right_size(sb3_vec):
     sb3_vec.reset()
     sb3_vec.step_async(np.zeros(6))
     flat = sb3_vec.step_wait()[0]
-    other = PlatoonSB3VecEnv(2, env_id="PlatoonGym/Thesis-v0")
+    other = PlatoonSB3VecEnv(2, env_id="PlatoonGym/Thesis-v1")
     other.seed(0)
     other.reset()
     other.step_async(np.zeros((2, 3)))
@@ -118,7 +118,7 @@ def test_baseline_options_out_of_range_are_named(spec, message):
 
 
 def test_the_largest_allowed_margin_still_gives_finite_actions():
-    env = gym.make("PlatoonGym/Thesis-v0")
+    env = gym.make("PlatoonGym/Thesis-v1")
     obs, _ = env.reset(seed=0)
     action, _ = make_baseline("static_feedback", dt=0.1, margin=1e3).predict(obs)
     assert np.all(np.isfinite(action))

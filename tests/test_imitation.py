@@ -27,7 +27,7 @@ from platoon_gym.train.imitation_recipe import resolve_recipe  # noqa: E402
 from platoon_gym.train.policies import load_policy  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-EGO = "PlatoonGym/HeterogeneousEgo-v0"
+EGO = "PlatoonGym/HeterogeneousEgo-v1"
 SHIPPED = ROOT / "pretrained" / "dagger_mpc_local"
 #: a DAgger run of a few seconds: 2 rounds of 3 short 3-truck episodes, a small expert horizon
 TINY = {"dagger": {"iterations": 2, "platoons": 3, "n_trucks": [3], "duration": 4.0, "time_budget_s": 60},
@@ -92,7 +92,7 @@ def test_tiny_dagger_run_writes_a_loadable_run_folder(tmp_path):
     policy = load_policy(str(run_dir), dt=0.1)  # no trust: config + weights, nothing unpickled
     import gymnasium as gym
 
-    env = gym.make("PlatoonGym/Heterogeneous-v0", n_trucks=4, scenario="brake")
+    env = gym.make("PlatoonGym/Heterogeneous-v1", n_trucks=4, scenario="brake")
     obs = np.stack([env.reset(seed=seed)[0] for seed in (0, 1)]).astype(np.float64)  # (2 platoons, 3 followers, F)
     obs[..., columns.SPACING_ERROR] += [[1.0, -0.5, 0.0], [0.0, 2.0, -1.0]]  # rows that need a command
     action, _ = policy.predict(obs)

@@ -155,7 +155,7 @@ def test_action_map_is_piecewise_linear_and_bounded():
 
 
 def test_vector_infos_an_earlier_step_returned_are_never_overwritten():
-    envs = gym.make_vec("PlatoonGym/Heterogeneous-v0", num_envs=4, duration=1.0, vectorization_mode="vector_entry_point")
+    envs = gym.make_vec("PlatoonGym/Heterogeneous-v1", num_envs=4, duration=1.0, vectorization_mode="vector_entry_point")
     obs, info = envs.reset(seed=0)
     held = [(obs, info)]
     copies = [(obs.copy(), {k: np.copy(v) for k, v in info.items() if not isinstance(v, dict)})]

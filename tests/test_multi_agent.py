@@ -26,7 +26,7 @@ from platoon_gym.registration import HETEROGENEOUS  # noqa: E402
 from platoon_gym.rewards import FOLLOWER_TERMS, REWARD_TERMS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-HET = "PlatoonGym/Heterogeneous-v0"
+HET = "PlatoonGym/Heterogeneous-v1"
 #: tight gaps and strong limits: random actions collide within an episode
 CRASHY = dict(r=0.0, h=0.05, u_max=5.0, u_min=-5.0)
 
@@ -156,7 +156,7 @@ def test_copies_continue_identically():
 
 
 def test_bad_constructor_arguments():
-    for kwargs in (dict(env_id="PlatoonGym/ThesisEgo-v0"), dict(control="ego")):
+    for kwargs in (dict(env_id="PlatoonGym/ThesisEgo-v1"), dict(control="ego")):
         with pytest.raises(ValueError, match="control"):
             parallel_env(**kwargs)
     with pytest.raises(ValueError, match="render_mode"):

@@ -128,11 +128,11 @@ def test_unsaturated_optimum_costs_no_more_than_the_static_feedback(order: str) 
 
 def test_optimum_through_gym_make_and_without_a_seed() -> None:
     """A gym.make wrapper works, and seed=None replays the episode the env's own generator draws."""
-    env = gym.make("PlatoonGym/Heterogeneous-v0", duration=5.0)
+    env = gym.make("PlatoonGym/Heterogeneous-v1", duration=5.0)
     env.reset(seed=5)  # the generator now stands somewhere inside its stream
     traj = clairvoyant_optimum(env)
     assert traj.n_steps == 50 and traj.label == "optimum"
-    again = gym.make("PlatoonGym/Heterogeneous-v0", duration=5.0)
+    again = gym.make("PlatoonGym/Heterogeneous-v1", duration=5.0)
     again.reset(seed=5)
     np.testing.assert_array_equal(rollout(again, make_baseline("acc")).position[:, 0], traj.position[:, 0])
 
@@ -140,7 +140,7 @@ def test_optimum_through_gym_make_and_without_a_seed() -> None:
 def test_optimum_episode_ends_where_the_env_ends_it() -> None:
     """A TimeLimit wrapper's steps, and a leader whose controller winds up (tau_1 = 0.1 s under
     limits of 1 m/s^2, docs/model.md section 3): the episode ends there whatever the followers do."""
-    assert clairvoyant_optimum(gym.make("PlatoonGym/Heterogeneous-v0", max_episode_steps=30), seed=0).n_steps == 30
+    assert clairvoyant_optimum(gym.make("PlatoonGym/Heterogeneous-v1", max_episode_steps=30), seed=0).n_steps == 30
     with pytest.warns(UserWarning, match="right-half-plane zero"):
         env = PlatoonEnv(n_trucks=4, tau=[0.1, 1.0, 1.0, 1.0], u_max=1.0, u_min=-1.0, scenario="thesis")
         static = rollout(env, make_baseline("static_feedback"), seed=0)

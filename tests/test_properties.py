@@ -29,7 +29,7 @@ from hypothesis import strategies as st
 from platoon_gym import baselines, config, params, rewards, scenarios
 from platoon_gym.schema import TRUCK_PARAMETER, TRUCK_PARAMETER_NAMES, Bounds
 
-THESIS = "PlatoonGym/Thesis-v0"
+THESIS = "PlatoonGym/Thesis-v1"
 STEPS = 500
 #: Data generation is quick, but each example then runs 500 steps; too_slow measures both.
 SETTINGS = {"deadline": None, "derandomize": True, "suppress_health_check": [HealthCheck.too_slow]}

@@ -40,7 +40,7 @@ except ImportError:
     HAVE_RAY = False
 needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="Ray Tune is not installed (pip install 'platoon-gym[ray]')")
 
-EGO = "PlatoonGym/HeterogeneousEgo-v0"
+EGO = "PlatoonGym/HeterogeneousEgo-v1"
 #: a PPO that trains a few thousand steps in seconds
 TINY_SPACE = {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1, "policy_kwargs.net_arch": [8]}
 TUNE = [sys.executable, "-m", "platoon_gym.train.tune"]
@@ -227,7 +227,7 @@ def test_a_sweep_writes_one_train_run_folder_per_trial(tmp_path, local_ray):
     for line in rows[1:]:
         row = dict(zip(header, line.split(",")))
         run = experiment / row["run_folder"]  # relative to the experiment folder
-        assert run.parent.parent.name == row["trial"] and run.name == "HeterogeneousEgo-v0_1"
+        assert run.parent.parent.name == row["trial"] and run.name == "HeterogeneousEgo-v1_1"
         config = yaml.safe_load((run / "config.yaml").read_text())
         assert config["status"] == "finished" and config["hyperparams"]["n_steps"] == 64
         assert config["hyperparams"]["policy_kwargs"]["net_arch"] == [8]  # the dotted key, over the file's others
@@ -250,7 +250,7 @@ def test_jobs_run_as_tasks_return_the_local_results_in_order(local_ray):
 
     policy = load_policy("static_feedback", dt=0.1)
     # jobs of different lengths, the longest first, so that the tasks finish out of order
-    jobs = [functools.partial(evaluate_episodes, policy, "PlatoonGym/Thesis-v0", {"n_trucks": n_trucks}, n, seed)
+    jobs = [functools.partial(evaluate_episodes, policy, "PlatoonGym/Thesis-v1", {"n_trucks": n_trucks}, n, seed)
             for seed, n, n_trucks in ((0, 4, 10), (5, 1, 4), (7, 2, 6), (9, 1, 4))]
     remote = run_jobs(jobs)
     assert plain(remote) == plain(run_jobs_locally(jobs))  # number for number

@@ -32,7 +32,7 @@ from platoon_gym.train.run_folder import read_eval_rows  # noqa: E402
 from platoon_gym.train.serialization import NormalizationStats, UntrustedFileError, algo_class  # noqa: E402
 from platoon_gym.train.train import train  # noqa: E402
 
-EGO = "PlatoonGym/HeterogeneousEgo-v0"
+EGO = "PlatoonGym/HeterogeneousEgo-v1"
 TINY = {
     "ppo": {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1, "policy_kwargs": {"net_arch": [8]},
             "normalize": {"norm_obs": True, "norm_reward": True}},
@@ -56,7 +56,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
 def observations(n: int = 16) -> np.ndarray:
     import gymnasium as gym
 
-    env = gym.make("PlatoonGym/Heterogeneous-v0")
+    env = gym.make("PlatoonGym/Heterogeneous-v1")
     obs = [env.reset(seed=k)[0] for k in range(n)]
     return np.stack(obs)  # (n, 3 followers, features)
 
@@ -317,10 +317,15 @@ def test_only_the_newest_checkpoint_keeps_the_replay_buffer(runs):
 
 def test_a_second_interrupt_waits_for_the_save():
     events = []
-    with pytest.raises(KeyboardInterrupt):
-        with atomic.signals_deferred():
-            signal.raise_signal(signal.SIGINT)
-            events.append("saved")  # reached: the signal waited
+    # Python's own Ctrl-C handler, whatever an earlier test in this process left (ray.init installs its own)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with atomic.signals_deferred():
+                signal.raise_signal(signal.SIGINT)
+                events.append("saved")  # reached: the signal waited
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert events == ["saved"]
 
 
@@ -333,7 +338,7 @@ def test_sigkill_loses_at_most_one_checkpoint_interval_and_resume_continues(tmp_
     cmd = [*base, "--algo", "ppo", "--env", EGO, "-n", "1000000", "-f", str(tmp_path), "--save-freq", "128",
            "--eval-freq", "64", "--eval-episodes", "1", "--no-progress", "-params", *params]
     process = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    run_dir = tmp_path / "ppo" / "HeterogeneousEgo-v0_1"
+    run_dir = tmp_path / "ppo" / "HeterogeneousEgo-v1_1"
     deadline = time.monotonic() + 120
     try:
         while len(checkpoints.complete_checkpoints(run_dir)) < 3 and time.monotonic() < deadline:

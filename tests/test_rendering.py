@@ -13,7 +13,7 @@ from platoon_gym import rendering
 from platoon_gym.rendering import (COLLISION, HEIGHT, MARGIN, NON_FINITE, ROAD, SATURATED, TRUCK_BOTTOM, TRUCK_TOP,
                                    WIDTH, PlatoonRenderer, saturated_trucks)
 
-THESIS = "PlatoonGym/Thesis-v0"
+THESIS = "PlatoonGym/Thesis-v1"
 
 
 def frames_of(actions: list[np.ndarray], seed: int = 0, env_id: str = THESIS, **kwargs) -> list[np.ndarray]:
@@ -78,7 +78,7 @@ def test_closed_gap_is_highlighted():
 
 def test_frames_are_deterministic_for_the_same_seed_and_actions():
     actions = [np.random.default_rng(1).uniform(-1, 1, 3) for _ in range(20)]
-    kwargs = dict(env_id="PlatoonGym/Heterogeneous-v0")
+    kwargs = dict(env_id="PlatoonGym/Heterogeneous-v1")
     first, second = frames_of(actions, seed=7, **kwargs), frames_of(actions, seed=7, **kwargs)
     assert all(np.array_equal(a, b) for a, b in zip(first, second))
     other = frames_of(actions, seed=8, **kwargs)  # other taus, so other motion

@@ -27,11 +27,11 @@ from platoon_gym.train.rllib_support import (SHARED_POLICY, load_rllib_policy,  
                                              make_multi_agent_env, make_single_env, shared_policy)
 from platoon_gym.train.serialization import UntrustedFileError  # noqa: E402
 
-THESIS = "PlatoonGym/Thesis-v0"
+THESIS = "PlatoonGym/Thesis-v1"
 
 
 def test_the_envs_rllib_builds():
-    single = make_single_env({"env_id": "PlatoonGym/ThesisEgo-v0"})
+    single = make_single_env({"env_id": "PlatoonGym/ThesisEgo-v1"})
     obs, _ = single.reset(seed=0)
     assert obs.shape == single.observation_space.shape == (N_FEATURES,) and single.action_space.shape == (1,)
     single.step(np.zeros(1, dtype=np.float32))

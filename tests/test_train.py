@@ -32,7 +32,7 @@ from platoon_gym.train.train import build_parser, train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "pretrained" / "ppo_local_heterogeneous"
-EGO = "PlatoonGym/HeterogeneousEgo-v0"
+EGO = "PlatoonGym/HeterogeneousEgo-v1"
 TINY = {
     "ppo": {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1, "policy_kwargs": {"net_arch": [8]}},
     "sac": {"learning_starts": 100, "batch_size": 32, "buffer_size": 1000, "policy_kwargs": {"net_arch": [8]}},
@@ -61,7 +61,7 @@ def eval_rows(run_dir: Path) -> list[dict]:
 @pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
 def test_short_run_saves_reloads_and_evaluates(algo, tmp_path):
     run_dir = quick(algo, tmp_path)
-    assert run_dir == tmp_path / algo / "HeterogeneousEgo-v0_1"
+    assert run_dir == tmp_path / algo / "HeterogeneousEgo-v1_1"
     for name in ("config.yaml", "command.txt", "model.zip", "evaluations.csv", "metrics.json"):
         assert (run_dir / name).is_file(), name
     config = yaml.safe_load((run_dir / "config.yaml").read_text())
@@ -84,38 +84,38 @@ def test_short_run_saves_reloads_and_evaluates(algo, tmp_path):
     policy = load_policy(str(run_dir), dt=0.1)
     assert isinstance(policy, LearnedPolicy) and policy.name
     for n_trucks in (4, 7):  # a local policy drives every follower of any platoon
-        env = gym.make("PlatoonGym/Heterogeneous-v0", n_trucks=n_trucks)
+        env = gym.make("PlatoonGym/Heterogeneous-v1", n_trucks=n_trucks)
         check_policy_matches_env(policy, env)
         traj = rollout(env, policy, seed=1, max_steps=50)
         assert traj.u_commanded.shape[1] == n_trucks and np.all(np.isfinite(traj.u_commanded))  # may crash: untrained
     batched, _ = policy.predict(np.tile(env.reset(seed=0)[0], (3, 1, 1)))
     assert batched.shape == (3, 6)
-    assert (tmp_path / algo / "HeterogeneousEgo-v0_2") == quick(algo, tmp_path, n=1, eval_episodes=0)  # n increments
+    assert (tmp_path / algo / "HeterogeneousEgo-v1_2") == quick(algo, tmp_path, n=1, eval_episodes=0)  # n increments
 
 
 def test_cli_centralised_run_and_mismatch(tmp_path):
     params = ["n_envs:1", "n_steps:128", "batch_size:64", "n_epochs:1", "policy_kwargs:{'net_arch':[8]}"]
-    cmd = [sys.executable, "-m", "platoon_gym.train.train", "--algo", "ppo", "--env", "PlatoonGym/Heterogeneous-v0", "-n", "128",
+    cmd = [sys.executable, "-m", "platoon_gym.train.train", "--algo", "ppo", "--env", "PlatoonGym/Heterogeneous-v1", "-n", "128",
            "--seed", "1", "-f", str(tmp_path), "--eval-freq", "128", "--eval-episodes", "1", "--no-progress",
            "-params", *params]
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    run_dir = tmp_path / "ppo" / "Heterogeneous-v0_1"
+    run_dir = tmp_path / "ppo" / "Heterogeneous-v1_1"
     # the command as typed, behind the console script that pyproject.toml installs for this main()
     assert (run_dir / "command.txt").read_text() == shlex.join(["platoon-train", *cmd[3:]]) + "\n"
     scripts = {e.name: e.value for e in importlib.metadata.entry_points(group="console_scripts")}
     assert scripts["platoon-train"] == "platoon_gym.train.train:main"
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["setup"] == "centralised"
     policy = load_policy(str(run_dir / "model.zip"), dt=0.1)
-    traj = rollout(gym.make("PlatoonGym/Heterogeneous-v0"), policy, seed=0, max_steps=20)
+    traj = rollout(gym.make("PlatoonGym/Heterogeneous-v1"), policy, seed=0, max_steps=20)
     assert traj.n_steps == 20
-    longer = gym.make("PlatoonGym/Heterogeneous-v0", n_trucks=6)
+    longer = gym.make("PlatoonGym/Heterogeneous-v1", n_trucks=6)
     with pytest.raises(ValueError, match="trained on 3 followers"):
         check_policy_matches_env(policy, longer)
     with pytest.raises(ValueError, match="trained on 3 followers.*holds 5 followers"):
         policy.predict(longer.reset(seed=0)[0])
     bad = subprocess.run([*cmd[:6], "PlatoonGym/Heterogenous-v0", "-n", "10"], cwd=tmp_path, capture_output=True, text=True)
-    assert bad.returncode != 0 and "did you mean 'PlatoonGym/Heterogeneous-v0'" in bad.stderr
+    assert bad.returncode != 0 and "did you mean 'PlatoonGym/Heterogeneous-v1'" in bad.stderr
 
 
 def test_a_users_hyperparameter_file_is_recorded_relative_to_the_run(tmp_path):
@@ -169,7 +169,7 @@ def test_interrupt_saves_model_and_note(tmp_path, monkeypatch):
 
 
 def test_clear_errors(tmp_path):
-    with pytest.raises(ValueError, match="did you mean 'PlatoonGym/HeterogeneousEgo-v0'"):
+    with pytest.raises(ValueError, match="did you mean 'PlatoonGym/HeterogeneousEgo-v1'"):
         train("ppo", "PlatoonGym/HeterogenousEgo-v0", 10, log_folder=tmp_path)
     with pytest.raises(ValueError, match="unknown algorithm 'ppo2'.*did you mean 'ppo'"):
         train("ppo2", EGO, 10, log_folder=tmp_path)
@@ -200,10 +200,10 @@ def test_clear_errors(tmp_path):
 def test_shipped_policy_keeps_gaps_positive():
     policy = load_policy(str(SHIPPED), dt=0.1)
     assert policy.setup == "local"
-    thesis = rollout(gym.make("PlatoonGym/Thesis-v0"), policy, seed=0)
+    thesis = rollout(gym.make("PlatoonGym/Thesis-v1"), policy, seed=0)
     assert minimum_gap(thesis) > 0 and not bool(thesis.terminated)
     assert episode_metrics(thesis)["n_steps"] == 300
-    ten = rollout(gym.make("PlatoonGym/Thesis-v0", n_trucks=10), policy, seed=0)
+    ten = rollout(gym.make("PlatoonGym/Thesis-v1", n_trucks=10), policy, seed=0)
     assert not collided(ten) and ten.n_steps == 300
 
 

@@ -66,8 +66,8 @@ def test_vector_env_equals_single_envs_across_autoresets(env_id):
 
 def test_collisions_end_episodes_at_different_steps_like_single_envs():
     kwargs = dict(u_max=5.0, initial_spacing_error_std=2.0, duration=20.0)
-    ours = gym.make_vec("PlatoonGym/Thesis-v0", num_envs=6, vectorization_mode="vector_entry_point", **kwargs)
-    ref = gym.make_vec("PlatoonGym/Thesis-v0", num_envs=6, vectorization_mode="sync", **kwargs)
+    ours = gym.make_vec("PlatoonGym/Thesis-v1", num_envs=6, vectorization_mode="vector_entry_point", **kwargs)
+    ref = gym.make_vec("PlatoonGym/Thesis-v1", num_envs=6, vectorization_mode="sync", **kwargs)
     terminations, _ = compare(ours, ref, steps=120, seed=2, scale=3.0)
     assert terminations >= 6
 
@@ -94,7 +94,7 @@ def test_heterogeneous_per_env_parameters_equal_single_envs(control):
 
 
 def test_vector_env_contract():
-    envs = PlatoonVectorEnv(3, **ENV_IDS["PlatoonGym/Heterogeneous-v0"], render_mode="rgb_array")
+    envs = PlatoonVectorEnv(3, **ENV_IDS["PlatoonGym/Heterogeneous-v1"], render_mode="rgb_array")
     assert envs.observation_space == batch_space(envs.single_observation_space, 3)
     assert envs.action_space == batch_space(envs.single_action_space, 3)
     obs, info = envs.reset(seed=1)
@@ -117,7 +117,7 @@ def test_vector_env_contract():
         info["speed"][0, 0] = 1.0
     frames = envs.render()
     assert len(frames) == 3 and frames[0].ndim == 3 and frames[0].dtype == np.uint8
-    again = PlatoonVectorEnv(3, **ENV_IDS["PlatoonGym/Heterogeneous-v0"])
+    again = PlatoonVectorEnv(3, **ENV_IDS["PlatoonGym/Heterogeneous-v1"])
     assert data_equivalence(again.reset(seed=1)[1]["tau"], envs.reset(seed=1)[1]["tau"])
     assert not np.array_equal(again.reset(seed=2)[1]["tau"], envs.reset(seed=1)[1]["tau"])
     assert envs.np_random_seed == (1, 2, 3)
@@ -153,7 +153,7 @@ def test_partial_reset_and_per_env_options_equal_single_envs():
 # --- stable-baselines3 ---------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("env_id", ["PlatoonGym/Heterogeneous-v0", "PlatoonGym/ThesisEgo-v0"])
+@pytest.mark.parametrize("env_id", ["PlatoonGym/Heterogeneous-v1", "PlatoonGym/ThesisEgo-v1"])
 def test_sb3_adapter_equals_dummy_vec_env(env_id):
     pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -184,7 +184,7 @@ def test_sb3_follower_agents_are_rewarded_by_their_own_terms():
     pytest.importorskip("stable_baselines3")
     from platoon_gym.sb3_vec_env import PlatoonSB3VecEnv
 
-    venv = PlatoonSB3VecEnv(3, env_id="PlatoonGym/Heterogeneous-v0", agents="follower", n_trucks=5)
+    venv = PlatoonSB3VecEnv(3, env_id="PlatoonGym/Heterogeneous-v1", agents="follower", n_trucks=5)
     assert venv.num_envs == 12 and venv.observation_space.shape == (1, N_FEATURES) and venv.action_space.shape == (1,)
     venv.seed(0)
     obs = venv.reset()
@@ -233,7 +233,7 @@ def test_sb3_trains_through_the_adapter_as_through_dummy_vec_env(one_torch_threa
 
     from platoon_gym.sb3_vec_env import PlatoonSB3VecEnv
 
-    env_id = "PlatoonGym/Heterogeneous-v0"
+    env_id = "PlatoonGym/Heterogeneous-v1"
     for algo, settings, steps in (("PPO", dict(n_steps=32, batch_size=64, n_epochs=1), 256),
                                   ("SAC", dict(learning_starts=50, batch_size=32), 120)):  # fmt: skip
         models = []
@@ -255,7 +255,7 @@ def test_sb3_trains_through_the_adapter_as_through_dummy_vec_env(one_torch_threa
 
 @pytest.mark.parametrize("name", ["cacc", "cacc_v2v", "static_feedback", "acc"])
 def test_batched_baselines_equal_single_env_baselines(name):
-    envs = PlatoonVectorEnv(6, **{**ENV_IDS["PlatoonGym/Heterogeneous-v0"], "n_trucks": 5})
+    envs = PlatoonVectorEnv(6, **{**ENV_IDS["PlatoonGym/Heterogeneous-v1"], "n_trucks": 5})
     obs, _ = envs.reset(seed=0)
     policy = make_baseline(name, dt=0.1)
     state, singles = None, [None] * 6
@@ -273,7 +273,7 @@ def test_batched_baselines_equal_single_env_baselines(name):
 
 def test_batch_rollout_equals_single_rollouts_row_by_row():
     per_env, seeds = grid(order=["ascending", "descending"], u_max=[0.6, 1.3], scenario=["brake", "thesis"], seed=[0, 1])
-    common = {**ENV_IDS["PlatoonGym/Heterogeneous-v0"], "n_trucks": 6, "scenario_params": None}
+    common = {**ENV_IDS["PlatoonGym/Heterogeneous-v1"], "n_trucks": 6, "scenario_params": None}
     for name in ("cacc", "acc"):
         policy = make_baseline(name, dt=0.1)
         result = batch_rollout(policy, per_env_kwargs=per_env, seeds=seeds, label=name, **common)

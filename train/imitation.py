@@ -3,7 +3,7 @@ times ``action_scale`` is the commanded acceleration (no analytic residual, no
 deadzone), one observation row in, one command out, so one network drives every
 follower of a platoon of any length.
 
-    python -m platoon_gym.train.imitation --env PlatoonGym/HeterogeneousEgo-v0 --seed 0 -f runs
+    python -m platoon_gym.train.imitation --env PlatoonGym/HeterogeneousEgo-v1 --seed 0 -f runs
 
 The recipe (expert, network, data, fit, training distribution) is
 train/hyperparams/imitation.yml (:mod:`platoon_gym.train.imitation_recipe`);
@@ -253,7 +253,7 @@ def round_estimate(rounds: Sequence[Mapping[str, Any]], dagger: Mapping[str, Any
     return max(r["seconds"] * (n - 1) / (r["n_trucks"] - 1) for r in rounds)
 
 
-def imitate(env_id: str = "PlatoonGym/HeterogeneousEgo-v0", seed: int = 0, log_folder: str | Path = "runs", *,
+def imitate(env_id: str = "PlatoonGym/HeterogeneousEgo-v1", seed: int = 0, log_folder: str | Path = "runs", *,
             recipe_file: str | Path | None = None, overrides: Mapping[str, Mapping[str, Any]] | None = None,
             threads: int = 1, verbose: int = 1, command: Sequence[str] | None = None) -> Path:
     """Run DAgger (module docstring) and return the run folder."""
@@ -362,7 +362,7 @@ def parse_overrides(items: Sequence[str] | None) -> dict[str, dict[str, Any]]:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog=IMITATION_COMMAND, description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", default="PlatoonGym/HeterogeneousEgo-v0", help="recipe entry and base platoon (default: %(default)s)")
+    parser.add_argument("--env", default="PlatoonGym/HeterogeneousEgo-v1", help="recipe entry and base platoon (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("-f", "--log-folder", default="runs", help="runs go to LOG_FOLDER/dagger/ENVNAME_N (default: %(default)s)")
     parser.add_argument("-conf", "--conf-file", default=None, help="recipe YAML (default: train/hyperparams/imitation.yml)")

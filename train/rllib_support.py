@@ -9,7 +9,7 @@ keep it in its own environment (``make test-rllib``: the RLlib tests and the env
 pass there, on gymnasium 1.2.2).
 
     from platoon_gym.train.rllib_support import example_config, train_rllib, load_rllib_policy
-    run = train_rllib(example_config("PlatoonGym/Thesis-v0"), iterations=50, out_dir="runs/rllib/shared_ppo")
+    run = train_rllib(example_config("PlatoonGym/Thesis-v1"), iterations=50, out_dir="runs/rllib/shared_ppo")
     policy = load_rllib_policy(run, dt=0.1, trust=True)
     action, _ = policy.predict(obs)          # obs (n_followers, N_FEATURES) or (n_envs, n_followers, N_FEATURES)
 
@@ -59,7 +59,7 @@ def _rllib(module: str = "ray.rllib") -> Any:
 
 def _env_parts(config: Mapping[str, Any]) -> tuple[str, dict[str, Any], PolicyIO]:
     """(env id, env kwargs, PolicyIO) of an RLlib env_config."""
-    return (config.get("env_id", "PlatoonGym/Thesis-v0"), dict(config.get("env_kwargs") or {}),
+    return (config.get("env_id", "PlatoonGym/Thesis-v1"), dict(config.get("env_kwargs") or {}),
             # no policy_io: PolicyIO's defaults, every observation column (from_config({}) would read the old 12)
             PolicyIO.from_config(config.get("policy_io") or PolicyIO().as_dict()))
 
@@ -145,7 +145,7 @@ def shared_policy(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
     return SHARED_POLICY
 
 
-def example_config(env_id: str = "PlatoonGym/Thesis-v0", env_kwargs: Mapping[str, Any] | None = None,
+def example_config(env_id: str = "PlatoonGym/Thesis-v1", env_kwargs: Mapping[str, Any] | None = None,
                    policy_io: Mapping[str, Any] | None = None, *, train_batch_size: int = 4000,
                    minibatch_size: int = 500, num_epochs: int = 10, hidden: tuple[int, ...] = (64, 64),
                    lr: float = 3e-4, num_env_runners: int = 0, seed: int = 0) -> Any:
@@ -286,7 +286,7 @@ def build_parser() -> Any:
         prog="python -m platoon_gym.train.rllib_support",
         description="Train the example multi-agent PPO (one policy shared by every follower) with RLlib and save it "
                     "for load_rllib_policy / train.evaluate --policies FOLDER --trust-model-code.")
-    parser.add_argument("--env", default="PlatoonGym/Thesis-v0", help="registered platoon id (default: %(default)s)")
+    parser.add_argument("--env", default="PlatoonGym/Thesis-v1", help="registered platoon id (default: %(default)s)")
     parser.add_argument("--iterations", type=int, default=50, help="RLlib training iterations (default: %(default)s)")
     parser.add_argument("-o", "--output", default="runs/rllib/shared_ppo", help="output folder, new or empty "
                         "(default: %(default)s)")

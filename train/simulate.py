@@ -2,7 +2,7 @@
 and write thesis-Figure-3-style plots.
 
     python -m platoon_gym.train.simulate                      # the thesis case, all baselines
-    python -m platoon_gym.train.simulate --env PlatoonGym/Heterogeneous-v0 --seed 3 \
+    python -m platoon_gym.train.simulate --env PlatoonGym/Heterogeneous-v1 --seed 3 \
         --env-kwargs order:descending --baselines static_feedback acc
 """
 
@@ -26,7 +26,7 @@ from platoon_gym.train.cli import check_env_id, parse_env_kwargs
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m platoon_gym.train.simulate", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", default="PlatoonGym/Thesis-v0", help="registered platoon id (default: %(default)s)")
+    parser.add_argument("--env", default="PlatoonGym/Thesis-v1", help="registered platoon id (default: %(default)s)")
     parser.add_argument("--env-kwargs", nargs="*", metavar="KEY:VALUE", help="overrides, e.g. dt:0.01 order:descending")
     parser.add_argument("--baselines", nargs="+", default=list(BASELINE_NAMES), choices=BASELINE_NAMES)
     parser.add_argument("--seed", type=int, default=0)

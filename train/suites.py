@@ -28,7 +28,7 @@ import numpy as np
 
 from platoon_gym.train.envs import draw_scenario
 
-#: tau range [s] drawn per truck for the heterogeneous orderings (as PlatoonGym/Heterogeneous-v0;
+#: tau range [s] drawn per truck for the heterogeneous orderings (as PlatoonGym/Heterogeneous-v1;
 #: an assumption, docs/parameters.md: no measured range was found). Above 1/3 s, so no leader is non-minimum phase.
 TAU_RANGE = (0.4, 1.2)
 #: what every case shares: the thesis's headway and speed, realistic truck length and
@@ -152,7 +152,7 @@ LIMITS: dict[str, dict[str, float]] = {
     # limits the leader's own saturation protects the string, with these it can out-brake its followers
     "weak_followers": {"u_max": 1.3, "u_min": -2.5, "leader_u_min": -7.0},
     "tight": {"u_max": 1.0, "u_min": -3.5},  # semitrailer acceleration, ENSEMBLE deceleration cap
-    # PlatoonGym/Thesis-v0's symmetric limit, never reached by its thesis case (peak |u| 0.65 m/s^2); a learned
+    # PlatoonGym/Thesis-v1's symmetric limit, never reached by its thesis case (peak |u| 0.65 m/s^2); a learned
     # policy observes the limits, so for it this is not the same as "unlimited"
     "thesis_v0": {"u_max": 5.0, "u_min": -5.0},
 }
@@ -258,7 +258,7 @@ BEYOND_ROWS: dict[str, CaseGroup] = {
     "J": CaseGroup("J same, leader poles -1 (the target's leader)", ("training_brakes",),
                    ("descending_even_h0.3_perturbed",), _WEAK, (4,), TRAINING_BRAKE_SEEDS),
     "K": CaseGroup("K cost: same platoon, thesis w (-1 m/s^2, 2 s)", ("thesis",), _H03, _WEAK, (4,), (0,)),
-    "L": CaseGroup("L cost: Thesis-v0 (tau 1, h 0.5, +-5 m/s^2)", ("thesis",), ("homogeneous",), ("thesis_v0",),
+    "L": CaseGroup("L cost: Thesis-v1 (tau 1, h 0.5, +-5 m/s^2)", ("thesis",), ("homogeneous",), ("thesis_v0",),
                    (4,), (0,)),
     "M": CaseGroup("M n4 h0.3 depth 6.5/7/7.5 x start 10/15/20 (40 s)", _LATE, _H03, _WEAK, (4,), (0,)),
 }

@@ -1,9 +1,9 @@
 """Train stable-baselines3 PPO, SAC or TD3 on a registered platoon id
 (rl-baselines3-zoo-style flags; hyperparameters in train/hyperparams/<algo>.yml).
 
-    python -m platoon_gym.train.train --algo ppo --env PlatoonGym/HeterogeneousEgo-v0 -n 200000 --seed 0
-    python -m platoon_gym.train.train --algo sac --env PlatoonGym/Thesis-v0 --setup centralised -n 50000
-    python -m platoon_gym.train.train --resume runs/ppo/HeterogeneousEgo-v0_1 -n 100000   # 100k more steps
+    python -m platoon_gym.train.train --algo ppo --env PlatoonGym/HeterogeneousEgo-v1 -n 200000 --seed 0
+    python -m platoon_gym.train.train --algo sac --env PlatoonGym/Thesis-v1 --setup centralised -n 50000
+    python -m platoon_gym.train.train --resume runs/ppo/HeterogeneousEgo-v1_1 -n 100000   # 100k more steps
 
 Set-ups: "local" (control="ego", ego="random": one follower at a random
 position learns a car-following policy from its own observation row; at
@@ -253,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m platoon_gym.train.train", description=__doc__.split("\n\n")[0],
                                      epilog=__doc__.split("\n\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algo", default="ppo", help=f"one of {', '.join(ALGOS)} (default: %(default)s)")
-    parser.add_argument("--env", default="PlatoonGym/HeterogeneousEgo-v0", help="registered platoon id (default: %(default)s)")
+    parser.add_argument("--env", default="PlatoonGym/HeterogeneousEgo-v1", help="registered platoon id (default: %(default)s)")
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="timesteps to train (with --resume: further steps)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the envs, the networks and SB3 (default: %(default)s)")
     parser.add_argument("--env-kwargs", nargs="*", metavar="KEY:VALUE", help="env overrides, e.g. n_trucks:6 order:descending")

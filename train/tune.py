@@ -1,8 +1,8 @@
 """Hyperparameter sweeps of :func:`platoon_gym.train.train.train` as Ray Tune trials.
 
-    platoon-tune --algo ppo --env PlatoonGym/HeterogeneousEgo-v0 --search-space space.yml -n 200000 --seeds 0 1
+    platoon-tune --algo ppo --env PlatoonGym/HeterogeneousEgo-v1 --search-space space.yml -n 200000 --seeds 0 1
     platoon-tune --search-space space.yml --num-samples 8 --asha --ray-address HEAD:6379 -f /shared/sweeps
-    platoon-tune --resume sweeps/ppo_HeterogeneousEgo-v0_1      # after Ctrl-C, a crash or a lost node
+    platoon-tune --resume sweeps/ppo_HeterogeneousEgo-v1_1      # after Ctrl-C, a crash or a lost node
 
 The search space (:mod:`platoon_gym.train.search_space`) is a YAML mapping of
 hyperparameter keys (those of train/hyperparams/<algo>.yml, validated like
@@ -210,7 +210,7 @@ def _next_name(log_folder: Path, algo: str, env_id: str) -> str:
 
 
 def sweep(search_space: str | Path | Mapping[str, Any], *, algo: str = "ppo",
-          env_id: str = "PlatoonGym/HeterogeneousEgo-v0", n_timesteps: int | None = None,
+          env_id: str = "PlatoonGym/HeterogeneousEgo-v1", n_timesteps: int | None = None,
           seeds: Sequence[int] | None = None, num_samples: int = 1, env_kwargs: Mapping[str, Any] | None = None,
           hyperparams_file: str | Path | None = None, log_folder: str | Path = "runs/tune", name: str | None = None,
           ray_address: str | None = None, num_cpus: int | None = None, max_concurrent: int | None = None,
@@ -335,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="platoon-tune", description=__doc__.split("\n\n")[0],
                                      epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algo", default="ppo", help="ppo, sac or td3 (default: %(default)s)")
-    parser.add_argument("--env", default="PlatoonGym/HeterogeneousEgo-v0", help="registered platoon id (default: %(default)s)")
+    parser.add_argument("--env", default="PlatoonGym/HeterogeneousEgo-v1", help="registered platoon id (default: %(default)s)")
     parser.add_argument("--search-space", metavar="FILE.yml", help="hyperparameter key -> value or distribution")
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="steps per trial (default: the hyperparameters' n_timesteps)")
     parser.add_argument("--num-samples", type=int, default=1, help="draws of the search space (times every grid value)")

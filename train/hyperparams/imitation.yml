@@ -45,4 +45,4 @@ default:
     brake_depth: [0.5, 7.5]
     brake_depth_schedule: null
 
-PlatoonGym/HeterogeneousEgo-v0: {}
+PlatoonGym/HeterogeneousEgo-v1: {}

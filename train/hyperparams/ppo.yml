@@ -31,7 +31,7 @@ default:
 # of the static feedback, zero inside a deadzone. For a pure learned policy
 # (no residual, measured far worse, see PRETRAINED.md) pass
 # -params "policy_io:{'action_scale':4.0}" "policy_kwargs:{'net_arch':[64,64],'activation_fn':'tanh','log_std_init':-1.5}"
-PlatoonGym/HeterogeneousEgo-v0:
+PlatoonGym/HeterogeneousEgo-v1:
   n_timesteps: 600000
   policy_kwargs:
     net_arch: [64, 64]

@@ -17,7 +17,7 @@ default:
   normalize: {norm_obs: false, norm_reward: false}
   policy_io: {obs_scaling: physical, action: physical, action_scale: 4.0, residual: null}
 
-PlatoonGym/HeterogeneousEgo-v0:
+PlatoonGym/HeterogeneousEgo-v1:
   scenario_randomization: suite
   env_kwargs:
     randomize: {tau: [0.4, 1.2], u_max: [1.0, 5.0], u_min: [-5.0, -2.0]}
