@@ -122,3 +122,20 @@ def test_the_largest_allowed_margin_still_gives_finite_actions():
     obs, _ = env.reset(seed=0)
     action, _ = make_baseline("static_feedback", dt=0.1, margin=1e3).predict(obs)
     assert np.all(np.isfinite(action))
+
+
+@pytest.mark.parametrize("seeds", [[-1], [2**40]])
+def test_evaluate_seeds_out_of_range_are_named(seeds):
+    from platoon_gym.train import suites
+
+    with pytest.raises(ValueError, match=r"seeds must be integers in \[0, 2\*\*32 - 1\]"):
+        suites.get_suite("quick", seeds=seeds)
+
+
+def test_ppo_refuses_sacs_automatic_entropy_coefficient():
+    from platoon_gym.train.hyperparameter_types import HyperparameterError
+    from platoon_gym.train.hyperparameters import validate_hyperparams
+
+    with pytest.raises(HyperparameterError, match="ent_coef 'auto'.*SAC's; ppo takes a number"):
+        validate_hyperparams("ppo", {"ent_coef": "auto"}, "test")
+    validate_hyperparams("sac", {"ent_coef": "auto"}, "test")  # SAC's own

@@ -133,6 +133,9 @@ def validate_hyperparams(algo: str, hyper: Mapping[str, Any], where: str) -> Non
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise HyperparameterError(f"{where}: unknown key {key!r} for {algo}{hint}")
     check_types(hyper, HYPERPARAMETER_TYPES, where)
+    if isinstance(hyper.get("ent_coef"), str) and algo != "sac":  # only SAC learns its entropy coefficient
+        raise HyperparameterError(f"{where}: ent_coef {hyper['ent_coef']!r} ('auto') is SAC's; {algo} takes a "
+                                  "number >= 0")
     pk = hyper.get("policy_kwargs") or {}
     if not isinstance(pk, dict):
         raise HyperparameterError(f"{where}: policy_kwargs must be a mapping, got {pk!r}")

@@ -310,6 +310,8 @@ def _integers(name: str, values: Sequence[int]) -> tuple[int, ...]:
     values = tuple(values)
     if not values or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in values):
         raise ValueError(f"{name} must be a non-empty list of integers, got {values!r}")
+    if name == "seeds" and not all(0 <= v < 2**32 for v in values):  # the range a Gymnasium seed has
+        raise ValueError(f"seeds must be integers in [0, 2**32 - 1], got {values!r}")
     return tuple(int(v) for v in values)
 
 
