@@ -152,7 +152,7 @@ class PlatoonEnv(gym.Env):
     ## Version History
 
     * v1: the observation gains the predecessor's tau and u_min and the age of its last V2V
-      message (12 columns); V2V delay, packet loss (Bernoulli, Gilbert-Elliott) and sensor
+      message (15 columns, 12 in v0); V2V delay, packet loss (Bernoulli, Gilbert-Elliott) and sensor
       noise (off by default: the ideal V2V of v0); an optional ``energy`` reward term;
       tighter validation (tau, poles, input limits, huge or non-real values).
     * v0: initial release.
