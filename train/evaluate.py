@@ -528,7 +528,6 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
             result.errors.append(f"{name}, sweep {sweep.name}: {type(exc).__name__}: {exc}")
         bar.update(len(sweep.omegas))
 
-    lines: dict[tuple[str, str], str] = {}  # (policy, case) -> its line of results.jsonl, for the rewrite in order
     try:
         with open(out / "results.jsonl", "w") as log:
             def done(record: dict[str, Any], traj: Any, case: Case) -> None:
@@ -537,10 +536,8 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                     if case.id in suite_obj.figure_cases:  # drawn by the worker while the episodes go on
                         result.pending[("timeseries", record["policy"], case.id)] = report.submit_time_series(
                             jobs, out, record["policy"], case.id, traj)
-                # the line first: an interrupt between the two must not leave a record without its line
-                lines[(record["policy"], record["case"])] = line = json.dumps(json_safe(record)) + "\n"
                 result.records.append(record)
-                log.write(line)
+                log.write(json.dumps(json_safe(record)) + "\n")
                 bar.update()
                 if on_episode is not None:
                     on_episode(record)
@@ -609,7 +606,7 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
         bar.close()
         try:
             with signals_deferred():  # an interrupt now (also the first) waits for the records to be complete
-                add_costs(result.records)
+                add_costs(result.records)  # every line is written again: the costs are known only now
                 lines = {(r["policy"], r["case"]): json.dumps(json_safe(r)) + "\n" for r in result.records}
                 _in_suite_order(result, position, lines, out / "results.jsonl")
         except KeyboardInterrupt:  # delivered after the block: what ran is complete, the report follows
