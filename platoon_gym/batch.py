@@ -29,8 +29,10 @@ vector env's infos do it, :meth:`publish`). From then on the batch never
 writes into those blocks again: the next step writes another state block, and
 a reset first copies the block it changes (copy on write). The other blocks
 come from a :class:`~platoon_gym.buffers.BufferPool`, which recycles a block
-only once no array that sees it is left. Nothing a caller holds is ever
-overwritten, and nothing is copied while nobody holds a view.
+only once no array that sees it is left; a new parameter block is such a
+recycled block with only the rows reset since it was in use copied in
+(:class:`~platoon_gym.buffers.RowTrackedCopies`). Nothing a caller holds is
+ever overwritten, and nothing is copied while nobody holds a view.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from typing import Sequence
 import numpy as np
 
 from platoon_gym import dynamics, kernel
-from platoon_gym.buffers import BufferPool
+from platoon_gym.buffers import BufferPool, RowTrackedCopies
 from platoon_gym.leader import LeaderGains
 from platoon_gym.params import PlatoonParams, RealisedRows
 from platoon_gym.scenarios import TABLE_ROWS, Disturbance
@@ -73,6 +75,7 @@ class PlatoonBatch:
         self.switch_times = np.full((n_platoons, 1), np.inf)  # sorted, padded with +inf
         self._published = {"state": False, "trucks": False}
         self._pool = BufferPool()
+        self._trucks_copies, self._trucks_generation = RowTrackedCopies(), 0
         #: counts the replacements of every block but ``state`` (whose users hold on to them)
         self.layout_version = 0
         self._disturbance: list[Disturbance | None] = [None] * n_platoons  # each row's, as compiled into its tables
@@ -95,21 +98,14 @@ class PlatoonBatch:
             return self._pool.empty(self.state.shape)
         return self.state
 
-    def next_trucks_block(self) -> np.ndarray:
-        """Where the step may carry the parameters: a new block once ``trucks`` was published."""
-        return self._pool.empty(self.trucks.shape) if self._published["trucks"] else self.trucks
-
-    def use_trucks_block(self, block: np.ndarray) -> None:
-        """The parameters live in ``block`` now (the step has carried them into it)."""
-        if block is not self.trucks:
-            self.trucks = block
-            self._published["trucks"] = False
-            self.layout_version += 1
-
     def _writable(self, block: str) -> np.ndarray:
         if self._published[block]:
             self._published[block] = False
-            setattr(self, block, self._pool.copy(getattr(self, block)))
+            if block == "trucks":  # changed only where rows reset: a recycled copy needs only the rows since
+                self.trucks = self._trucks_copies.copy(self.trucks, self._trucks_generation)
+                self._trucks_generation += 1
+            else:
+                setattr(self, block, self._pool.copy(getattr(self, block)))
             self.layout_version += 1
         return getattr(self, block)
 
@@ -149,6 +145,7 @@ class PlatoonBatch:
         start(rows, realised.values, realised.gains, v_ref, initial_spacing_error, np.full(rows.size, loss_model),
               np.broadcast_to(noise, (rows.size, noise.size)), state, self.memory, self.messages, trucks, self.platoon,
               self.counters, self.leader, self.dt)  # fmt: skip
+        self._trucks_copies.written(self._trucks_generation, rows)
         self.counters[kernel.DRAWS, rows] = streams is not None
         if streams is not None:
             self.counters[kernel.STREAM, rows] = streams

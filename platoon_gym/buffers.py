@@ -12,6 +12,11 @@ base-collapsing rule stops at a base of another type. So the weak reference
 dies exactly when no array that can see the buffer is left, and only then does
 the pool hand the buffer out again.
 (tests/test_kernel.py checks that rule on the installed numpy.)
+
+A block that changes a few rows at a time (the parameters, which change only
+where a platoon resets) is renewed by :class:`RowTrackedCopies`: a recycled
+buffer already holds an older version of the block, so only the rows changed
+since then are copied into it.
 """
 
 from __future__ import annotations
@@ -60,3 +65,50 @@ class BufferPool:
 
     def __getstate__(self) -> dict:
         return {"_keep": self._keep, "_buffers": []}  # a copy of the owner holds arrays of its own
+
+
+class RowTrackedCopies:
+    """Writable copies of a block (fields, rows, ...) whose versions differ in a few rows
+    (axis 1): each copy is a recycled buffer brought up to date by copying the rows
+    changed since the version it holds, or a full copy when there is no such buffer or
+    most rows changed. The owner numbers the versions (generations) and reports every
+    row it writes with :meth:`written`. A buffer is recycled only once no array that
+    sees it is left (as :class:`BufferPool`'s)."""
+
+    def __init__(self, keep: int = 3) -> None:
+        self._keep = keep
+        self._buffers: list[tuple[np.ndarray, weakref.ref, int]] = []  # (raw, handed out as, generation it holds)
+        self._log: list[tuple[int, np.ndarray]] = []  # (generation, rows written while it was current)
+
+    def written(self, generation: int, rows: np.ndarray) -> None:
+        """Rows of the block of ``generation`` were written (while it was the owner's current one)."""
+        self._log.append((generation, np.asarray(rows, dtype=np.int64)))
+
+    def copy(self, source: np.ndarray, generation: int) -> np.ndarray:
+        """A writable array equal to ``source``, the block of ``generation``; it becomes the
+        block of ``generation + 1``."""
+        size = source.nbytes
+        free = [k for k, (raw, handed, _) in enumerate(self._buffers) if raw.size == size and handed() is None]
+        k = max(free, key=lambda k: self._buffers[k][2], default=None)
+        if k is None:
+            raw = np.empty(size, np.uint8)
+            self._buffers.append((raw, weakref.ref(raw), -1))
+            k = len(self._buffers) - 1
+        raw, _, held = self._buffers[k]
+        flat = np.frombuffer(memoryview(raw), dtype=source.dtype)
+        out = flat.reshape(source.shape)
+        changed = [rows for g, rows in self._log if held < g <= generation]
+        rows = np.unique(np.concatenate(changed)) if held >= 0 and changed else None
+        if held < 0 or (rows is not None and 2 * rows.size > source.shape[1]):
+            np.copyto(out, source)
+        elif rows is not None:
+            out[:, rows] = source[:, rows]
+        self._buffers[k] = (raw, weakref.ref(flat), generation + 1)
+        if len(self._buffers) > self._keep:  # forget the oldest: it lives on while its holder keeps it
+            self._buffers.pop(min(range(len(self._buffers) - 1), key=lambda j: self._buffers[j][2]))
+        oldest = min(g for _, _, g in self._buffers)
+        self._log = [(g, rows) for g, rows in self._log if g > oldest]
+        return out
+
+    def __getstate__(self) -> dict:
+        return {"_keep": self._keep, "_buffers": [], "_log": []}

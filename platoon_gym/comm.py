@@ -1,7 +1,7 @@
 """V2V communication and sensing: what each follower receives from its
 predecessor and what its sensors measure. The only place in platoon_gym that
 decides it; the compiled step (:mod:`platoon_gym.kernel`) calls
-:func:`broadcast`, :func:`deliver` and :func:`received`, and the observation's
+:func:`relays` and :func:`received_ideal` / :func:`received_held`, and the observation's
 "received" columns (:data:`platoon_gym.schema.RECEIVED`) hold the answer.
 
 Broadcast. At every control instant t_k each truck broadcasts its message
@@ -65,8 +65,8 @@ _NOISE = tuple(schema.MEMORY_ROWS.index(f"noise_{q}") for q in schema.NOISY_MEAS
 _TAU, _U_MIN, _DELAY, _LOSS, _BURST = (schema.TRUCK_PARAMETER_NAMES.index(name)
                                        for name in ("tau", "u_min", "v2v_delay", "v2v_loss", "v2v_burst_length"))
 _SENT_ACC, _SENT_COMMAND = (schema.SENT.index(name) for name in ("acceleration", "command"))
-_HELD_ACC, _HELD_COMMAND, _HELD_STEP, _LINK_BAD, _DELIVERED = (
-    schema.MEMORY_ROWS.index(name) for name in ("held_acceleration", "held_command", "held_sent_step", "link_bad",
+_HELD_ACC, _HELD_COMMAND, _HELD_AGE, _LINK_BAD, _DELIVERED = (
+    schema.MEMORY_ROWS.index(name) for name in ("held_acceleration", "held_command", "held_age", "link_bad",
                                                 "delivered"))
 #: Rows of the ``trucks`` block after the parameters, derived from them at reset.
 DERIVED_TRUCK_ROWS = ("one_minus_decay", "delay_steps", "p_good_to_bad", "p_bad_to_good")
@@ -144,22 +144,44 @@ def _normal_pair(streams, b):
 @inline
 def start_row(messages, memory, trucks, platoon, b, dt, loss_model, noise_std):
     """Row b at equilibrium: the derived link rows, every slot of the message history
-    holding the equilibrium message, each follower holding it as sent d_i periods ago."""
+    holding the equilibrium message, each follower holding it as sent d_i periods ago.
+    Returns whether the row's V2V is ideal (no follower's link delays or loses), which
+    lets the step skip the history (:func:`relays`)."""
     platoon[_LOSS_MODEL, b] = loss_model
+    ideal = True
     for q in range(len(_NOISE_STD)):
         platoon[_NOISE_STD[q], b] = noise_std[q]
     for i in range(trucks.shape[2]):
         d = delay_steps(trucks[_DELAY, b, i], dt)
         fail, recover = link_transitions(trucks[_LOSS, b, i], trucks[_BURST, b, i], loss_model)
         trucks[_DELAY_STEPS, b, i], trucks[_GOOD_TO_BAD, b, i], trucks[_BAD_TO_GOOD, b, i] = d, fail, recover
+        if i >= 1 and (d > 0 or trucks[_LOSS, b, i] > 0.0):
+            ideal = False
         for slot in range(messages.shape[0]):
             messages[slot, _SENT_ACC, b, i] = 0.0
             messages[slot, _SENT_COMMAND, b, i] = 0.0
         memory[_HELD_ACC, b, i], memory[_HELD_COMMAND, b, i] = 0.0, 0.0
-        memory[_HELD_STEP, b, i] = -d
+        memory[_HELD_AGE, b, i] = d if i >= 1 else 0.0  # the leader receives nothing: delivered, age 0, always
         memory[_LINK_BAD, b, i], memory[_DELIVERED, b, i] = 0.0, 1.0
         for q in range(len(_NOISE)):
             memory[_NOISE[q], b, i] = 0.0
+    return ideal
+
+
+@inline
+def relays(state, memory, messages, trucks, platoon, streams, draws, ideal, b, k, first):
+    """This instant's V2V and sensing of row b (step k): :func:`broadcast` and :func:`deliver`,
+    or where the row's V2V is ideal only the sensors' draws: each follower then holds its
+    predecessor's message of this instant, which :func:`received_ideal` reads from the state, so the
+    history and the held rows are neither written nor read (they were a fifth of the step's
+    memory traffic)."""
+    if ideal:
+        if draws and is_noisy(platoon, b):
+            for i in range(1, memory.shape[2]):
+                _draw_noise(memory, platoon, streams, b, i)
+    else:
+        broadcast(state, platoon, messages, b, k)
+        deliver(messages, memory, trucks, platoon, streams, draws, b, k, first)
 
 
 @inline
@@ -179,6 +201,7 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
     its link loses it, and its sensors draw this instant's noise. ``first``: the
     reset's instant, where the link takes its stationary state and nothing is lost."""
     depth = messages.shape[0]
+    now = k % depth  # once per row: a modulo per truck cost as much as the rest of the delivery
     noisy = draws and is_noisy(platoon, b)
     for i in range(1, memory.shape[2]):
         lost = False
@@ -195,25 +218,48 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
             lost = bad and not first
         memory[_DELIVERED, b, i] = 0.0 if lost else 1.0
         if not lost:
-            sent = k - int(trucks[_DELAY_STEPS, b, i])
-            slot = sent % depth
+            d = int(trucks[_DELAY_STEPS, b, i])  # <= depth - 1: the history is as deep as the longest delay needs
+            slot = now - d if now >= d else now - d + depth
             memory[_HELD_ACC, b, i] = messages[slot, _SENT_ACC, b, i - 1]
             memory[_HELD_COMMAND, b, i] = messages[slot, _SENT_COMMAND, b, i - 1]
-            memory[_HELD_STEP, b, i] = sent
+            memory[_HELD_AGE, b, i] = d
+        else:
+            memory[_HELD_AGE, b, i] += 1.0
         if noisy:
-            for q in range(0, len(_NOISE), 2):
-                z0, z1 = _normal_pair(streams, b)
-                memory[_NOISE[q], b, i] = platoon[_NOISE_STD[q], b] * z0
-                memory[_NOISE[q + 1], b, i] = platoon[_NOISE_STD[q + 1], b] * z1
+            _draw_noise(memory, platoon, streams, b, i)
 
 
 @inline
-def received(memory, trucks, b, i, k, dt):
-    """What follower i >= 1 of platoon b holds from truck i - 1 at step k, in the order of
-    schema.RECEIVED: the message's acceleration and command, the sender's lag and
-    braking limit, and the message's age [s]."""
+def _draw_noise(memory, platoon, streams, b, i):
+    """This instant's sensor errors of follower i of row b."""
+    for q in range(0, len(_NOISE), 2):
+        z0, z1 = _normal_pair(streams, b)
+        memory[_NOISE[q], b, i] = platoon[_NOISE_STD[q], b] * z0
+        memory[_NOISE[q + 1], b, i] = platoon[_NOISE_STD[q + 1], b] * z1
+
+
+@inline
+def received_ideal(state, trucks, leader_command, b, i):
+    """What follower i >= 1 of platoon b holds from truck i - 1 now over ideal V2V, in the
+    order of schema.RECEIVED: the message :func:`broadcast` sends this instant (the
+    acceleration and command; ``leader_command`` is the leader's), the sender's lag and
+    braking limit, and the message's age (0 s)."""
+    command = state[_COMMAND, b, i - 1] if i > 1 else leader_command
+    return state[_ACC, b, i - 1], command, trucks[_TAU, b, i - 1], trucks[_U_MIN, b, i - 1], 0.0
+
+
+@inline
+def received_held(memory, trucks, b, i, dt):
+    """:func:`received_ideal` for a row whose links delay or lose: the message follower i
+    holds (:func:`deliver`) and its age [s]."""
     return (memory[_HELD_ACC, b, i], memory[_HELD_COMMAND, b, i], trucks[_TAU, b, i - 1],
-            trucks[_U_MIN, b, i - 1], (k - memory[_HELD_STEP, b, i]) * dt)
+            trucks[_U_MIN, b, i - 1], memory[_HELD_AGE, b, i] * dt)
+
+
+@inline
+def leader_command(platoon, b):
+    """The command the leader of row b broadcasts now (its controller output)."""
+    return platoon[_LEADER_COMMAND, b]
 
 
 @inline

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import literal_unroll, prange
+from numba import prange
 
 from platoon_gym import comm, dynamics, rewards, schema
 from platoon_gym._jit import inline, jit, parallel_jit
@@ -48,9 +48,10 @@ LEADER_COMMAND, V_REF, DISTURBANCE, K1, K2, K3 = (
 #: Rows of the integer ``counters`` block (batch,): steps taken, the next switching instant
 #: of w, whether the row steps (1) or is frozen (0), whether its leader transition is the
 #: one of its current leader (1), whether its steps draw random numbers (lost messages,
-#: sensor noise: platoon_gym.comm), and the state of its stream (the bits of a uint64).
-COUNTERS = ("step_count", "switch_next", "active", "leader_ready", "draws", "stream")
-STEP_COUNT, SWITCH_NEXT, ACTIVE, LEADER_READY, DRAWS, STREAM = range(len(COUNTERS))
+#: sensor noise: platoon_gym.comm), the state of its stream (the bits of a uint64), and
+#: whether its V2V is ideal (comm.relays).
+COUNTERS = ("step_count", "switch_next", "active", "leader_ready", "draws", "stream", "ideal_v2v")
+STEP_COUNT, SWITCH_NEXT, ACTIVE, LEADER_READY, DRAWS, STREAM, IDEAL_V2V = range(len(COUNTERS))
 #: Rows of ``flags``.
 FLAGS = ("collision", "leader_diverged", "terminated", "truncated")
 COLLIDED, DIVERGED, TERMINATED, TRUNCATED = range(len(FLAGS))
@@ -124,13 +125,9 @@ def _leader_split(b, x0, x1, x2, x3, t, dt, trucks, platoon, w_table, w_count, s
 
 @inline
 def _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader, w_table, w_count, switch_times,
-             commands, dt, mode, in_place, trucks_out, copy_trucks):  # fmt: skip
+             commands, dt, mode, in_place):  # fmt: skip
     eps = BOUNDARY_TOLERANCE * dt
     for b in range(lo, hi):
-        if copy_trucks:  # the parameters of the published block, carried into the new one
-            for p in range(trucks.shape[0]):
-                for i in range(trucks.shape[2]):
-                    trucks_out[p, b, i] = trucks[p, b, i]
         if not counters[ACTIVE, b]:
             if not in_place:
                 state[:, b, :] = previous[:, b, :]
@@ -237,48 +234,70 @@ def _sensor_error(memory, trucks, b, i, quantity):
     return 0.0
 
 
-@inline
-def _observe_row(out, b, j, i, state, memory, trucks, noisy, k, dt):
-    """Row j of out[b] for follower i at step k: the columns of schema.OBSERVATION_COLUMNS."""
-    message = comm.received(memory, trucks, b, i, k, dt)
-    c = 0
-    for column in literal_unroll(_COLUMNS):
-        source, field = column
-        if source == _MEASURED:
-            value = _measured(state, b, i, field)
-            if noisy:  # a branch, not + 0.0: exact sensors keep every bit (-0.0 too)
-                value += _sensor_error(memory, trucks, b, i, field)
-            out[b, j, c] = value
-        elif source == _RECEIVED:
-            out[b, j, c] = message[field]
-        elif source == _OWN:
-            out[b, j, c] = state[field, b, i]
+def _column_expression(source: int, field: int, noisy: bool) -> str:
+    """The value of one observation column of follower i of row b, as a Python expression;
+    ``noisy``: measured quantities with this instant's sensor error added."""
+    if source == _MEASURED:
+        if field == _RELATIVE_SPEED:
+            value = f"state[{SPEED}, b, i - 1] - state[{SPEED}, b, i]"
         else:
-            out[b, j, c] = trucks[field, b, i]
-        c += 1
+            value = f"state[{_MEASURED_ROW[field]}, b, i]"
+        if noisy and (field == _MEASURED_ERROR or _NOISE_OF[field] >= 0):
+            value = f"{value} + _sensor_error(memory, trucks, b, i, {field})"
+        return value
+    if source == _RECEIVED:
+        return f"message[{field}]"
+    return f"state[{field}, b, i]" if source == _OWN else f"trucks[{field}, b, i]"
+
+
+def _observe_followers_source() -> str:
+    """The source of ``_observe_followers``: for each of its four cases (sensor noise or not,
+    ideal V2V or not) a loop over the followers with one assignment per column of
+    schema.OBSERVATION_COLUMNS, its source and field written in as literals. (Looping over
+    the table, even unrolled, and testing the cases inside the loop cost 3.4x the rest of
+    the step: numba kept them as run-time branches and lookups.)"""
+    lines = ["def _observe_followers(out, b, controlled, every_follower, state, memory, trucks, platoon, noisy, ideal, dt):",
+             '    """Row j of out[b] for follower controlled[b, j] of row b (``every_follower``: j + 1): the columns',
+             '    of schema.OBSERVATION_COLUMNS."""',
+             "    leader_command = comm.leader_command(platoon, b)"]
+    for noisy in (True, False):
+        lines.append("    if noisy:" if noisy else "    else:")
+        for ideal in (True, False):
+            lines.append("        if ideal:" if ideal else "        else:")
+            lines.append("            for j in range(out.shape[1]):")
+            lines.append("                i = j + 1 if every_follower else controlled[b, j]")
+            lines.append("                message = " + ("comm.received_ideal(state, trucks, leader_command, b, i)" if ideal
+                                                         else "comm.received_held(memory, trucks, b, i, dt)"))
+            lines += [f"                out[b, j, {c}] = {_column_expression(source, field, noisy)}"
+                      for c, (source, field) in enumerate(_COLUMNS)]
+    return "\n".join(lines) + "\n"
+
+
+# compiled under this file's name, so that numba caches it (and platoon_gym._jit stamps it) with the rest
+exec(compile(_observe_followers_source(), __file__, "exec"))
+_observe_followers = inline(_observe_followers)  # noqa: F821
 
 
 @inline
 def _observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
              write_follower_obs, dt, first):  # fmt: skip
     """Messages, sensor readings and observation of each row in ``rows`` (``first``: just reset)."""
+    streams = counters[STREAM]  # a view, made once: one per row cost as much as a row's observation
     for b in rows:
-        k = counters[STEP_COUNT, b]
+        ideal, draws = counters[IDEAL_V2V, b] == 1, counters[DRAWS, b] == 1
         if first or counters[ACTIVE, b]:
-            comm.broadcast(state, platoon, messages, b, k)
-            comm.deliver(messages, memory, trucks, platoon, counters[STREAM], counters[DRAWS, b] == 1, b, k, first)
-        noisy = counters[DRAWS, b] == 1 and comm.is_noisy(platoon, b)
-        for j in range(controlled.shape[1]):
-            _observe_row(obs, b, j, controlled[b, j], state, memory, trucks, noisy, k, dt)
+            comm.relays(state, memory, messages, trucks, platoon, streams, draws, ideal, b,
+                        counters[STEP_COUNT, b], first)  # fmt: skip
+        noisy = draws and comm.is_noisy(platoon, b)  # exact sensors add nothing, not + 0.0: -0.0 stays
+        _observe_followers(obs, b, controlled, False, state, memory, trucks, platoon, noisy, ideal, dt)
         if write_follower_obs:  # what the baseline followers of ego mode read
-            for i in range(1, state.shape[2]):
-                _observe_row(follower_obs, b, i - 1, i, state, memory, trucks, noisy, k, dt)
+            _observe_followers(follower_obs, b, controlled, True, state, memory, trucks, platoon, noisy, ideal, dt)
 
 
 # --- entry points ------------------------------------------------------------------------------
 
 
-def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, trucks_out, copy_trucks, use_base, memory,
+def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, use_base, memory,
            messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, commands, weights,
            n_steps, scores, flags, agent_terms, follower_obs, scalars):  # fmt: skip
     """Every phase of the step for the rows lo..hi, which stay in cache meanwhile. The
@@ -291,7 +310,7 @@ def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, trucks
     write_agent_terms = agent_terms.shape[0] == N_TERMS and agent_terms.shape[1] == state.shape[1]
     _commands(lo, hi, actions, controlled, base_actions, use_base, trucks, commands, counters)
     _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader, w_table, w_count, switch_times,
-             commands, dt, mode, in_place, trucks_out, copy_trucks)  # fmt: skip
+             commands, dt, mode, in_place)  # fmt: skip
     _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_steps, dt, bound, scores, flags,
              agent_terms, write_agent_terms, sums)  # fmt: skip
     _observe(range(lo, hi), state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs, use_base,
@@ -315,29 +334,27 @@ def _finite(actions):
 
 
 @jit
-def step(actions, base_actions, previous, state, in_place, obs, trucks_out, copy_trucks, use_base, memory, messages,
+def step(actions, base_actions, previous, state, in_place, obs, use_base, memory, messages,
          trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, commands, weights, n_steps, scores,
          flags, agent_terms, follower_obs, dt, mode, bound):  # fmt: skip
     """One control period of every active row (see the module docstring); inactive
     rows keep their state. Writes ``obs`` (float32) for every row and, if asked,
-    ``follower_obs``. ``in_place``: ``previous`` is ``state``. With ``copy_trucks``
-    it also copies ``trucks`` into ``trucks_out`` (a published parameter block
-    carried into a new one as the step reads it). The arguments after
-    ``copy_trucks`` change only when the batch's layout does (callers keep them as
-    a tuple). Returns False, changing nothing, if an action is not finite."""
+    ``follower_obs``. ``in_place``: ``previous`` is ``state``. The arguments after
+    ``obs`` change only when the batch's layout does (callers keep them as a
+    tuple). Returns False, changing nothing, if an action is not finite."""
     if not _finite(actions):
         return False
     n_rows = state.shape[1]
     for lo in range(0, n_rows, CHUNK):
-        _chunk_inlined(lo, min(lo + CHUNK, n_rows), actions, base_actions, previous, state, in_place, obs, trucks_out,
-                       copy_trucks, use_base, memory, messages, trucks, platoon, counters, leader, w_table, w_count,
+        _chunk_inlined(lo, min(lo + CHUNK, n_rows), actions, base_actions, previous, state, in_place, obs,
+                       use_base, memory, messages, trucks, platoon, counters, leader, w_table, w_count,
                        switch_times, controlled, commands, weights, n_steps, scores, flags, agent_terms, follower_obs,
                        (dt, mode, bound))  # fmt: skip
     return True
 
 
 @parallel_jit
-def step_parallel(actions, base_actions, previous, state, in_place, obs, trucks_out, copy_trucks, use_base, memory,
+def step_parallel(actions, base_actions, previous, state, in_place, obs, use_base, memory,
                   messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, commands, weights,
                   n_steps, scores, flags, agent_terms, follower_obs, dt, mode, bound):  # fmt: skip
     """:func:`step` with the chunks shared among numba's threads (NUMBA_NUM_THREADS): rows
@@ -347,7 +364,7 @@ def step_parallel(actions, base_actions, previous, state, in_place, obs, trucks_
     n_rows = state.shape[1]
     for chunk in prange((n_rows + CHUNK - 1) // CHUNK):
         _chunk_called(chunk * CHUNK, min(chunk * CHUNK + CHUNK, n_rows), actions, base_actions, previous, state,
-                      in_place, obs, trucks_out, copy_trucks, use_base, memory, messages, trucks, platoon, counters,
+                      in_place, obs, use_base, memory, messages, trucks, platoon, counters,
                       leader,
                       w_table, w_count, switch_times, controlled, commands, weights, n_steps, scores, flags,
                       agent_terms, follower_obs, (dt, mode, bound))  # fmt: skip
@@ -405,7 +422,7 @@ def _start_rows(rows, values, gains, v_ref, errors, loss_models, noise_stds, sta
         platoon[V_REF, b] = v_ref[k]
         platoon[DISTURBANCE, b] = 0.0
         platoon[K1, b], platoon[K2, b], platoon[K3, b] = k1, k2, k3
-        comm.start_row(messages, memory, trucks, platoon, b, dt, loss_models[k], noise_stds[k])
+        counters[IDEAL_V2V, b] = comm.start_row(messages, memory, trucks, platoon, b, dt, loss_models[k], noise_stds[k])
         counters[STEP_COUNT, b] = 0
         counters[ACTIVE, b] = 1
 

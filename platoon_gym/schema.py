@@ -184,10 +184,10 @@ SENT: tuple[str, ...] = ("acceleration", "command")
 
 #: Rows of the ``memory`` block of a batch (platoon_gym.batch): what the step keeps per truck
 #: besides the state fields: the acceleration at the start of the last step (the jerk term),
-#: and per receiving truck (platoon_gym.comm) the message it holds, the step it was sent at,
+#: and per receiving truck (platoon_gym.comm) the message it holds, its age [periods],
 #: the state of its link (1: in a loss burst), whether this step's message arrived, and this
 #: step's sensor noise. What each truck sent is in the batch's message history.
-MEMORY_ROWS: tuple[str, ...] = ("acceleration_before", *(f"held_{name}" for name in SENT), "held_sent_step",
+MEMORY_ROWS: tuple[str, ...] = ("acceleration_before", *(f"held_{name}" for name in SENT), "held_age",
                                 "link_bad", "delivered", *(f"noise_{name}" for name in NOISY_MEASUREMENTS))
 
 #: Where an observation column's value comes from.

@@ -32,7 +32,7 @@ from platoon_gym.schema import LOSS_MODELS, MEMORY_ROWS, NOISY_MEASUREMENTS, STA
 LEADER_DIVERGENCE_BOUND = 1e4
 _SCENARIO_CACHE_SIZE = 256
 _INT64 = np.iinfo(np.int64)
-_DELIVERED, _HELD_STEP = (MEMORY_ROWS.index(name) for name in ("delivered", "held_sent_step"))
+_DELIVERED, _HELD_AGE = (MEMORY_ROWS.index(name) for name in ("delivered", "held_age"))
 
 
 class PlatoonTask:
@@ -213,12 +213,10 @@ class PlatoonTask:
 
     # --- step -------------------------------------------------------------------------------
 
-    def advance(self, actions: np.ndarray, resets_follow: bool = False) -> None:
+    def advance(self, actions: np.ndarray) -> None:
         """Apply normalised actions (batch, n_controlled): the reward is then
-        ``scores[-1]``, the end flags ``flags`` (kernel.FLAGS). ``resets_follow``:
-        rows will be reset right after, so a published parameter block is carried
-        into a new one by the step itself (cheaper than the copy a reset would make).
-        Raises ValueError, changing nothing, if an action is not finite."""
+        ``scores[-1]``, the end flags ``flags`` (kernel.FLAGS). Raises ValueError,
+        changing nothing, if an action is not finite."""
         b = self.batch
         actions = np.ascontiguousarray(actions, dtype=np.float64)
         base = self._no_base
@@ -230,20 +228,16 @@ class PlatoonTask:
             base = np.ascontiguousarray(base, dtype=np.float64)
         obs = self._obs_pool.empty(self.last_obs.shape, np.float32)
         state = b.next_state_block()
-        trucks = b.next_trucks_block() if resets_follow else b.trucks
         arguments = self._arguments
         if arguments[0] != b.layout_version:
             arguments = self._kernel_arguments()
-        if not self._step(actions, base, b.state, state, state is b.state, obs, trucks, trucks is not b.trucks,
-                          *arguments[1]):  # fmt: skip
+        if not self._step(actions, base, b.state, state, state is b.state, obs, *arguments[1]):
             _check_finite(actions)
         b.state = state
-        if trucks is not b.trucks:
-            b.use_trucks_block(trucks)
         self.last_obs = obs
 
     def _kernel_arguments(self) -> tuple:
-        """(layout version, the arguments of kernel.step after ``copy_trucks``), rebuilt when
+        """(layout version, the arguments of kernel.step after ``obs``), rebuilt when
         the batch's layout has changed."""
         b = self.batch
         if self._arguments[0] != b.layout_version:
@@ -253,10 +247,10 @@ class PlatoonTask:
                 self.flags, self.agent_terms, self.follower_obs, b.dt, b.mode, LEADER_DIVERGENCE_BOUND))  # fmt: skip
         return self._arguments
 
-    def step(self, actions: np.ndarray, resets_follow: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Apply normalised actions (batch, n_controlled); returns new arrays (reward,
         terminated, truncated); see :meth:`advance`."""
-        self.advance(actions, resets_follow)
+        self.advance(actions)
         return (self.scores[len(REWARD_TERMS)].copy(), self.flags[kernel.TERMINATED].copy(),
                 self.flags[kernel.TRUNCATED].copy())
 
@@ -287,7 +281,7 @@ class PlatoonTask:
             trucks = trucks[:parameters]
         else:
             state, trucks = b.state[:, rows].copy(), b.trucks[:parameters, rows].copy()
-        links = _links(b.memory[:, rows], b.step_count[rows, None], b.dt)
+        links = _links(b.memory[:, rows], b.dt)
         return self._assemble(b.time[rows], state, trucks, b.platoon[kernel.DISTURBANCE, rows].copy(),
                               self.flags[:, rows].copy(), self.scores[:, rows].copy(), self.controlled[rows, 0] + 1,
                               links)  # fmt: skip
@@ -295,7 +289,7 @@ class PlatoonTask:
     def info(self, row: int) -> dict[str, Any]:
         """``info`` of one platoon: per-truck arrays (new every call, as Gymnasium asks) and Python scalars."""
         b = self.batch
-        links = _links(b.memory[:, row], b.step_count[row], b.dt)
+        links = _links(b.memory[:, row], b.dt)
         return self._assemble(int(b.step_count[row]) * b.dt, b.state[:, row].copy(),
                               b.trucks[: len(TRUCK_PARAMETER_NAMES), row].copy(),
                               float(b.platoon[kernel.DISTURBANCE, row]), self.flags[:, row].tolist(),
@@ -318,13 +312,10 @@ class PlatoonTask:
         return info
 
 
-def _links(memory: np.ndarray, step_count: Any, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def _links(memory: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """(delivered, age [s]) per truck of ``memory`` rows (..., trucks); the leader, which
-    receives nothing, counts as delivered with age 0."""
-    delivered = memory[_DELIVERED] > 0
-    age = (step_count - memory[_HELD_STEP]) * dt
-    delivered[..., 0], age[..., 0] = True, 0.0
-    return delivered, age
+    receives nothing, counts as delivered with age 0 (comm.start_row keeps it so)."""
+    return memory[_DELIVERED] > 0, memory[_HELD_AGE] * dt
 
 
 def _read_only(view: np.ndarray) -> np.ndarray:

@@ -196,7 +196,7 @@ class PlatoonVectorEnv(VectorEnv):
         if actions.shape != self.action_space.shape:
             raise ValueError(f"actions must have shape {self.action_space.shape}, got {actions.shape}")
         resets = self._autoreset.any()
-        reward, terminated, truncated = self.task.step(actions, resets_follow=resets)  # new arrays
+        reward, terminated, truncated = self.task.step(actions)  # new arrays
         if resets:  # NEXT_STEP: sub-envs that ended last step start over now
             rows = np.flatnonzero(self._autoreset)
             generators = self._generators

@@ -54,6 +54,31 @@ def test_ideal_settings_given_explicitly_change_no_bit():
         assert np.all(y["v2v_delivered"]) and np.all(y["v2v_message_age"] == 0.0)
 
 
+@pytest.mark.parametrize("noise", [None, {"gap": 0.1, "speed": 0.05}])
+def test_the_ideal_link_shortcut_equals_the_message_history(noise):
+    # ideal V2V skips the history and reads the predecessor's state (comm.relays); the same
+    # platoon forced through broadcast and deliver must give every bit of the observation
+    from platoon_gym import kernel
+
+    cacc = make_baseline("cacc", dt=0.1)
+    runs = []
+    for shortcut in (True, False):
+        env = PlatoonEnv(**HET, initial_spacing_error_std=0.3, sensor_noise=noise)
+        obs, _ = env.reset(seed=9)
+        batch = env.task.batch
+        assert batch.counters[kernel.IDEAL_V2V, 0] == 1
+        batch.counters[kernel.IDEAL_V2V, 0] = int(shortcut)
+        seen = [obs]
+        for _ in range(150):
+            obs, _, terminated, truncated, info = env.step(cacc.predict(obs)[0] + 0.3 * np.sin(obs[:, GAP]))
+            seen.append(obs)
+            assert np.all(info["v2v_delivered"]) and np.all(info["v2v_message_age"] == 0.0)
+            if terminated or truncated:
+                break
+        runs.append(np.array(seen))
+    assert runs[0].shape == runs[1].shape and runs[0].tobytes() == runs[1].tobytes()
+
+
 @pytest.mark.parametrize("dt, delay", [(0.1, 0.1), (0.1, 0.25), (0.05, [0.0, 0.12, 0.3, 0.0, 0.05])])
 def test_a_delayed_run_equals_the_ideal_platoon_fed_the_delayed_messages_by_hand(dt, delay):
     """The CACC reads its predecessor's acceleration and command by V2V. With a delay D

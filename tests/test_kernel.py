@@ -190,7 +190,29 @@ def test_a_pooled_buffer_is_reused_only_once_nothing_sees_it():
     assert len(pool._buffers) == 2
 
 
-@pytest.mark.parametrize("scale", [1e-3, 0.1, 0.5, 1.5, 4.0, 30.0])  # each Pade degree and the squarings
+def test_row_tracked_copies_equal_their_source_and_never_change_what_is_held():
+    from platoon_gym.buffers import RowTrackedCopies
+
+    rng = np.random.default_rng(0)
+    copies = RowTrackedCopies(keep=3)
+    current, generation = rng.normal(size=(5, 200, 3)), 0
+    held: list[tuple[np.ndarray, np.ndarray]] = []  # (a block handed out, what it held then)
+    for k in range(60):
+        current = copies.copy(current, generation)  # the published block is renewed before a write
+        generation += 1
+        np.testing.assert_array_equal(current, held[-1][1] if held else current)
+        rows = rng.choice(200, size=rng.integers(1, 120), replace=False)  # a few rows, or most
+        current[:, rows] = rng.normal(size=(5, rows.size, 3))
+        copies.written(generation, rows)
+        held.append((current, current.copy()))
+        if k % 7 != 3:  # the caller lets go of older blocks, except a few it keeps for long
+            held = [h for j, h in enumerate(held) if j >= len(held) - 2 or j % 5 == 0]
+    for block, snapshot in held:
+        np.testing.assert_array_equal(block, snapshot)
+    assert len(copies._buffers) <= 3 and all(g > min(b[2] for b in copies._buffers) for g, _ in copies._log)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 0.1, 0.5, 1.5, 4.0, 30.0])  # each Pade degree and the squarings@pytest.mark.parametrize("scale", [1e-3, 0.1, 0.5, 1.5, 4.0, 30.0])  # each Pade degree and the squarings
 def test_matrix_exponential_matches_scipy_at_every_degree(scale):
     rng = np.random.default_rng(int(scale * 1000))
     for _ in range(5):

@@ -64,6 +64,19 @@ def test_vector_env_equals_single_envs_across_autoresets(env_id):
     assert truncations >= 12
 
 
+def test_staggered_autoresets_renew_the_parameters_row_by_row_like_single_envs():
+    # episodes of different lengths: a step resets one or two of twelve rows, so a new parameter
+    # block is a recycled one with only those rows copied in (buffers.RowTrackedCopies); the infos
+    # compared every step are the parameters each single env reports
+    per_env = [dict(duration=d) for d in (0.7, 1.1, 1.3, 1.7, 2.3, 2.9, 3.1, 3.7, 4.1, 4.3, 4.7, 5.3)]
+    env_id = "PlatoonGym/Heterogeneous-v1"  # tau drawn at every reset
+    ours = gym.make_vec(env_id, num_envs=len(per_env), vectorization_mode="vector_entry_point", per_env_kwargs=per_env)
+    ref = SyncVectorEnv([functools.partial(gym.make, env_id, **kw) for kw in per_env],
+                        autoreset_mode=AutoresetMode.NEXT_STEP)  # fmt: skip
+    terminations, truncations = compare(ours, ref, steps=80, seed=4)
+    assert terminations + truncations >= 30  # about 80 steps / each episode length
+
+
 def test_collisions_end_episodes_at_different_steps_like_single_envs():
     kwargs = dict(u_max=5.0, initial_spacing_error_std=2.0, duration=20.0)
     ours = gym.make_vec("PlatoonGym/Thesis-v1", num_envs=6, vectorization_mode="vector_entry_point", **kwargs)
