@@ -10,6 +10,7 @@ everything downstream trusts it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Mapping
 
@@ -69,14 +70,14 @@ class TaskConfig:
     def n_steps(self) -> int:
         return int(math.ceil(self.duration / self.dt - 1e-9))
 
-    @property
+    @functools.cached_property  # read at every reset; the config never changes
     def max_delay_steps(self) -> int:
         """The most control periods a message can wait (platoon_gym.comm.delay_steps)."""
         from platoon_gym.comm import delay_steps
 
         return delay_steps(self.platoon.extremes("v2v_delay")[1], self.dt)
 
-    @property
+    @functools.cached_property
     def draws_while_stepping(self) -> bool:
         """Whether a step can draw random numbers (lost messages, sensor noise)."""
         return self.platoon.extremes("v2v_loss")[1] > 0 or any(v > 0 for v in self.sensor_noise.values())

@@ -41,15 +41,25 @@ def generator_handles(rngs: Sequence[np.random.Generator]) -> np.ndarray:
     ``next_uint32``. Valid while the generators live: keep them referenced."""
     out = np.empty((len(rngs), 3), dtype=np.int64)
     for k, rng in enumerate(rngs):
-        c = rng.bit_generator.ctypes
-        out[k] = (c.state_address, _address(c.next_double), _address(c.next_uint32))
+        bitgen = _bitgen_fields(rng.bit_generator.capsule)
+        out[k] = (bitgen[_BITGEN_STATE], bitgen[_BITGEN_NEXT_DOUBLE], bitgen[_BITGEN_NEXT_UINT32])
     return out
 
 
-def _address(function) -> int:
+#: numpy's bitgen_t (numpy/random/bitgen.h): the state, then next_uint64, next_uint32, next_double
+#: and next_raw, all pointers; a BitGenerator's ``capsule`` holds one
+_BITGEN_STATE, _BITGEN_NEXT_UINT32, _BITGEN_NEXT_DOUBLE = 0, 2, 3
+
+
+def _bitgen_fields(capsule) -> tuple[int, ...]:
+    """The five pointers of the bitgen_t in a BitGenerator's capsule. (Its ``ctypes``
+    attribute gives them too, but keeps a ctypes object of ~1.4 kB alive per generator:
+    23 MB for a vector env of 16384 platoons.)"""
     import ctypes
 
-    return ctypes.cast(function, ctypes.c_void_p).value
+    get = ctypes.pythonapi.PyCapsule_GetPointer
+    get.restype, get.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+    return tuple(ctypes.c_void_p.from_address(get(capsule, b"BitGenerator") + 8 * k).value or 0 for k in range(5))
 
 
 def _caller(return_type, llvm_type):
