@@ -21,8 +21,10 @@ the same controller in both layouts.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 
+import numba
 import numpy as np
 
 from platoon_gym.actions import command_to_action
@@ -155,6 +157,32 @@ def platoon_arrays(tau: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return arrays[0], arrays[1]
 
 
+#: The sign checks of :func:`validate_observation`: (column, name, allowed, kind); kind 0: > 0,
+#: 1: < 0, 2: >= 0.
+_SIGN_CHECKS = ((TAU, "tau", "> 0", 0), (H, "h", "> 0", 0), (U_MIN, "u_min", "< 0", 1), (U_MAX, "u_max", "> 0", 0),
+                (PREDECESSOR_TAU, "predecessor_tau", "> 0", 0), (PREDECESSOR_U_MIN, "predecessor_u_min", "< 0", 1),
+                (MESSAGE_AGE, "message_age", ">= 0", 2))
+_CHECK_COLUMNS = np.array([c[0] for c in _SIGN_CHECKS], dtype=np.int64)
+_CHECK_KINDS = np.array([c[3] for c in _SIGN_CHECKS], dtype=np.int64)
+
+
+@numba.njit(cache=True)
+def _first_violation(obs, columns, kinds):
+    """-1 if every entry of ``obs`` (rows, features) is finite and every sign check holds;
+    len(columns) if an entry is not finite; else the index of the first check that fails.
+    (One compiled pass: the numpy checks cost as much as a baseline's whole command.)"""
+    bad_sign = columns.size + 1
+    for r in range(obs.shape[0]):
+        for c in range(obs.shape[1]):
+            if not math.isfinite(obs[r, c]):
+                return columns.size
+        for k in range(columns.size):
+            v, kind = obs[r, columns[k]], kinds[k]
+            if not ((kind == 0 and v > 0.0) or (kind == 1 and v < 0.0) or (kind == 2 and v >= 0.0)):
+                bad_sign = min(bad_sign, k)
+    return -1 if bad_sign > columns.size else bad_sign
+
+
 def validate_observation(observation: np.ndarray) -> np.ndarray:
     """The observation as float64, after checking its shape ``(..., N_FEATURES)``,
     that it is finite, that tau, h > 0 and that u_min < 0 < u_max."""
@@ -164,19 +192,14 @@ def validate_observation(observation: np.ndarray) -> np.ndarray:
             f"observation must have shape (..., n_controlled, {N_FEATURES}) with the features of "
             f"platoon_gym.observation on the last axis, got shape {obs.shape}"
         )
-    if not np.all(np.isfinite(obs)):
+    problem = _first_violation(np.ascontiguousarray(obs).reshape(-1, N_FEATURES), _CHECK_COLUMNS, _CHECK_KINDS)
+    if problem == len(_SIGN_CHECKS):
         raise ValueError(f"observation must be finite, got {np.count_nonzero(~np.isfinite(obs))} NaN/inf entries")
-    for index, label, allowed, ok in (
-        (TAU, "tau", "> 0", obs[..., TAU] > 0.0),
-        (H, "h", "> 0", obs[..., H] > 0.0),
-        (U_MIN, "u_min", "< 0", obs[..., U_MIN] < 0.0),
-        (U_MAX, "u_max", "> 0", obs[..., U_MAX] > 0.0),
-        (PREDECESSOR_TAU, "predecessor_tau", "> 0", obs[..., PREDECESSOR_TAU] > 0.0),
-        (PREDECESSOR_U_MIN, "predecessor_u_min", "< 0", obs[..., PREDECESSOR_U_MIN] < 0.0),
-        (MESSAGE_AGE, "message_age", ">= 0", obs[..., MESSAGE_AGE] >= 0.0),
-    ):
-        if not np.all(ok):
-            raise ValueError(f"observation feature {label} must be {allowed}, got {obs[..., index][~ok].ravel()[:3]}")
+    if problem >= 0:
+        index, label, allowed, kind = _SIGN_CHECKS[problem]
+        values = obs[..., index]
+        ok = values > 0.0 if kind == 0 else (values < 0.0 if kind == 1 else values >= 0.0)
+        raise ValueError(f"observation feature {label} must be {allowed}, got {values[~ok].ravel()[:3]}")
     return obs
 
 

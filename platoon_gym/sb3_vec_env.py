@@ -190,15 +190,10 @@ class PlatoonSB3VecEnv(VecEnv):
         rows = np.arange(self.task.batch.n_platoons) if rows is None else np.asarray(rows)
         if self.info_mode == "minimal":
             return [{} for _ in range(len(rows) * k)]
-        arrays = self.task.info_arrays(rows)
-        out = []
-        for n in range(len(rows)):
-            info = {key: _item(value, n) for key, value in arrays.items()}
-            if k == 1:
-                out.append(info)
-            else:
-                out.extend({**info, "rewards": dict(info["rewards"]), "truck": j + 2} for j in range(k))
-        return out
+        per_platoon = _per_row(self.task.info_arrays(rows))
+        if k == 1:
+            return per_platoon
+        return [{**info, "rewards": dict(info["rewards"]), "truck": j + 2} for info in per_platoon for j in range(k)]
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -231,8 +226,10 @@ class PlatoonSB3VecEnv(VecEnv):
         return [False for _ in self._get_indices(indices)]
 
 
-def _item(value: Any, n: int) -> Any:
-    """Entry n of an info array (a Python scalar or a per-truck array), recursively."""
-    if isinstance(value, dict):
-        return {key: _item(v, n) for key, v in value.items()}
-    return value[n].item() if value.ndim == 1 else value[n]
+def _per_row(arrays: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The info arrays (each over the rows) as one dict per row: Python scalars where an array has
+    one value per row, per-truck arrays (views) where it has a row of them, nested dicts likewise.
+    Key by key, each array split in one call (element by element cost 3.5x the step at 64 envs)."""
+    columns = [_per_row(value) if isinstance(value, dict) else (value.tolist() if value.ndim == 1 else list(value))
+               for value in arrays.values()]
+    return [dict(zip(arrays, values)) for values in zip(*columns)]

@@ -469,3 +469,34 @@ def test_the_cacc_falls_back_to_an_acc_on_stale_rows_and_resumes_without_a_jump(
         make_baseline("cacc", dt=0.1, fallback="brake")
     with pytest.raises(ValueError, match="max_message_age must be a finite number >= 0"):
         make_baseline("cacc_fallback", dt=0.1, max_message_age=-1.0)
+
+
+@pytest.mark.parametrize("column, value, message", [
+    ("tau", 0.0, "tau must be > 0"), ("h", -0.1, "h must be > 0"), ("u_min", 0.5, "u_min must be < 0"),
+    ("u_max", 0.0, "u_max must be > 0"), ("predecessor_tau", -1.0, "predecessor_tau must be > 0"),
+    ("predecessor_u_min", 0.0, "predecessor_u_min must be < 0"), ("message_age", -0.1, "message_age must be >= 0"),
+    ("gap", np.inf, "must be finite, got 1 NaN/inf"), ("speed", np.nan, "must be finite, got 1 NaN/inf"),
+])
+def test_every_baseline_names_the_observation_feature_that_is_out_of_range(column, value, message):
+    env_obs = np.tile(np.array([10.0, 0.0, 0.0, 20.0, 0.0, 0.0, 0.0, 0.0, 0.6, 0.5, -4.0, 1.3, 0.6, -4.0, 0.0]),
+                      (6, 3, 1))  # fmt: skip
+    assert env_obs.shape[-1] == ob.N_FEATURES
+    make_baseline("static_feedback").predict(env_obs)  # valid as it is
+    bad = env_obs.copy()
+    bad[4, 1, ob.column_index(column)] = value
+    for name in ("static_feedback", "cacc", "acc"):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            make_baseline(name, dt=0.1).predict(bad)
+
+
+def test_a_non_finite_entry_is_named_before_a_sign_and_signs_in_their_order():
+    from platoon_gym.baselines.policy import validate_observation
+
+    obs = np.tile(np.array([10.0, 0.0, 0.0, 20.0, 0.0, 0.0, 0.0, 0.0, 0.6, 0.5, -4.0, 1.3, 0.6, -4.0, 0.0]), (5, 1))
+    obs[0, ob.column_index("u_max")] = -1.0  # a sign, in the first row
+    obs[3, ob.column_index("tau")] = -2.0  # an earlier check, in a later row
+    with pytest.raises(ValueError, match="feature tau must be > 0"):
+        validate_observation(obs)
+    obs[4, 0] = np.nan
+    with pytest.raises(ValueError, match="must be finite"):
+        validate_observation(obs)
