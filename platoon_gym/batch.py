@@ -142,9 +142,8 @@ class PlatoonBatch:
         state, trucks = self._writable("state"), self._writable("trucks")
         noise = np.zeros(len(NOISY_MEASUREMENTS)) if noise_std is None else np.asarray(noise_std, dtype=np.float64)
         start = kernel.start_rows_parallel if rows.size >= kernel.PARALLEL_RESETS else kernel.start_rows
-        start(rows, realised.values, realised.gains, v_ref, initial_spacing_error, np.full(rows.size, loss_model),
-              np.broadcast_to(noise, (rows.size, noise.size)), state, self.memory, self.messages, trucks, self.platoon,
-              self.counters, self.leader, self.dt)  # fmt: skip
+        start(rows, realised.values, realised.gains, v_ref, initial_spacing_error, int(loss_model), noise, state,
+              self.memory, self.messages, trucks, self.platoon, self.counters, self.leader, self.dt)  # fmt: skip
         self._trucks_copies.written(self._trucks_generation, rows)
         self.counters[kernel.DRAWS, rows] = streams is not None
         if streams is not None:

@@ -384,14 +384,14 @@ def observe_rows(rows, state, memory, messages, trucks, platoon, counters, contr
              write_follower_obs, dt, True)  # fmt: skip
 
 
-def _start_rows(rows, values, gains, v_ref, errors, loss_models, noise_stds, state, memory, messages, trucks, platoon,
+def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state, memory, messages, trucks, platoon,
                 counters, leader, dt):  # fmt: skip
     """Put ``rows`` at equilibrium at V0: per-truck parameters ``values`` (len(TRUCK_PARAMETERS),
     len(rows), m) and the rows derived from them (comm.DERIVED_TRUCK_ROWS), the leader's
     ``gains`` (len(rows), 3) and its exact transition (kept where the row's leader is the one it
     had), every truck at v_ref at its desired gap plus ``errors`` [m], zero acceleration, input
-    and controller state, step 0, and communication at equilibrium (comm.start_row) with each
-    row's loss model and sensor noise stds. (The switching pointer and the streams are the
+    and controller state, step 0, and communication at equilibrium (comm.start_row) with the
+    rows' loss model and sensor noise stds. (The switching pointer and the streams are the
     batch's to set.)"""
     for k in prange(rows.size):
         b = rows[k]
@@ -422,7 +422,7 @@ def _start_rows(rows, values, gains, v_ref, errors, loss_models, noise_stds, sta
         platoon[V_REF, b] = v_ref[k]
         platoon[DISTURBANCE, b] = 0.0
         platoon[K1, b], platoon[K2, b], platoon[K3, b] = k1, k2, k3
-        counters[IDEAL_V2V, b] = comm.start_row(messages, memory, trucks, platoon, b, dt, loss_models[k], noise_stds[k])
+        counters[IDEAL_V2V, b] = comm.start_row(messages, memory, trucks, platoon, b, dt, loss_model, noise_std)
         counters[STEP_COUNT, b] = 0
         counters[ACTIVE, b] = 1
 

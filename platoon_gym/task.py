@@ -287,10 +287,14 @@ class PlatoonTask:
                               links)  # fmt: skip
 
     def info(self, row: int) -> dict[str, Any]:
-        """``info`` of one platoon: per-truck arrays (new every call, as Gymnasium asks) and Python scalars."""
+        """``info`` of one platoon: per-truck arrays (new every call, as Gymnasium asks:
+        its checker refuses two calls' arrays that share memory) and Python scalars."""
         b = self.batch
-        links = _links(b.memory[:, row], b.dt)
-        return self._assemble(int(b.step_count[row]) * b.dt, b.state[:, row].copy(),
+        if b.counters[kernel.IDEAL_V2V, row]:  # every message arrives at once: nothing to read
+            links = (np.ones(self.n_trucks, dtype=bool), np.zeros(self.n_trucks))
+        else:
+            links = _links(b.memory[:, row], b.dt)
+        return self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, b.state[:, row].copy(),
                               b.trucks[: len(TRUCK_PARAMETER_NAMES), row].copy(),
                               float(b.platoon[kernel.DISTURBANCE, row]), self.flags[:, row].tolist(),
                               self.scores[:, row].tolist(), int(self.controlled[row, 0]) + 1, links)  # fmt: skip
