@@ -173,8 +173,8 @@ def relays(state, memory, messages, trucks, platoon, streams, draws, ideal, b, k
     """This instant's V2V and sensing of row b (step k): :func:`broadcast` and :func:`deliver`,
     or where the row's V2V is ideal only the sensors' draws: each follower then holds its
     predecessor's message of this instant, which :func:`received_ideal` reads from the state, so the
-    history and the held rows are neither written nor read (they were a fifth of the step's
-    memory traffic)."""
+    history and the held rows are neither written nor read (about a fifth of the rows the
+    step touches per truck)."""
     if ideal:
         if draws and is_noisy(platoon, b):
             for i in range(1, memory.shape[2]):
@@ -201,7 +201,7 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
     its link loses it, and its sensors draw this instant's noise. ``first``: the
     reset's instant, where the link takes its stationary state and nothing is lost."""
     depth = messages.shape[0]
-    now = k % depth  # once per row: a modulo per truck cost as much as the rest of the delivery
+    now = k % depth  # once per row, not per truck
     noisy = draws and is_noisy(platoon, b)
     for i in range(1, memory.shape[2]):
         lost = False
