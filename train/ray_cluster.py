@@ -170,9 +170,18 @@ def run_jobs(jobs: Sequence[Callable[[], Any]], *, address: str | None = None, n
     try:
         return ray.get(refs)
     except BaseException:  # an error or Ctrl-C: the tasks still queued or running are of no use
-        for ref in refs:
-            ray.cancel(ref, force=True)
+        cancel_unfinished(ray, refs)
         raise
+
+
+def cancel_unfinished(ray: Any, refs: Sequence[Any]) -> None:
+    """Cancel the tasks of ``refs`` that have not finished: queued ones never run, running ones get a
+    KeyboardInterrupt. Not by force: Ray 2.60 aborts the driver process ("Check failed: ... Tried to
+    complete task that was not pending", seen in CI) when a task is force-cancelled while its
+    result is on its way back."""
+    _, unfinished = ray.wait(list(refs), num_returns=len(refs), timeout=0)
+    for ref in unfinished:
+        ray.cancel(ref, force=False)
 
 
 def run_jobs_locally(jobs: Sequence[Callable[[], Any]]) -> list[Any]:

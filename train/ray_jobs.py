@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 from platoon_gym.train import atomic
-from platoon_gym.train.ray_cluster import connect
+from platoon_gym.train.ray_cluster import cancel_unfinished, connect
 
 __all__ = ["RayJob", "RayJobs"]
 
@@ -160,10 +160,11 @@ class RayJobs:
 
     def close(self, terminate: bool = False) -> None:
         """Cancel the tasks not finished (after an interrupt: their results are of no use); ``terminate``:
-        the local :class:`~platoon_gym.train.jobs.Jobs`' argument, the same here (a task is cancelled by force)."""
-        for job in self._jobs:
-            if not job.done and not job.future.done():
-                self._ray.cancel(job.ref, force=True)
+        the local :class:`~platoon_gym.train.jobs.Jobs`' argument, the same here (ray_cluster.cancel_unfinished:
+        not by force)."""
+        refs = [job.ref for job in self._jobs if not job.done]
+        if refs:
+            cancel_unfinished(self._ray, refs)
         self._jobs, self._stored = [], {}
 
     def __enter__(self) -> "RayJobs":
