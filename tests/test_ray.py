@@ -258,3 +258,23 @@ def test_jobs_run_as_tasks_return_the_local_results_in_order(local_ray):
     assert run_jobs([]) == []
     with pytest.raises(FileNotFoundError, match="no such policy"):  # the job's own exception type
         run_jobs([functools.partial(load_policy, "no_such_policy", dt=0.1)])
+
+
+def test_unfinished_tasks_are_cancelled_without_force_and_finished_ones_are_left_alone():
+    # a forced cancel of a task whose result is on its way back aborted the driver (Ray 2.60, in CI)
+    from platoon_gym.train.ray_cluster import cancel_unfinished
+
+    class FakeRay:
+        def __init__(self) -> None:
+            self.cancelled: list[tuple[str, bool]] = []
+
+        def wait(self, refs, num_returns, timeout):
+            assert timeout == 0 and num_returns == len(refs)
+            return [r for r in refs if r.startswith("done")], [r for r in refs if not r.startswith("done")]
+
+        def cancel(self, ref, force=False):
+            self.cancelled.append((ref, force))
+
+    fake = FakeRay()
+    cancel_unfinished(fake, ["done-1", "running-2", "queued-3", "done-4"])
+    assert fake.cancelled == [("running-2", False), ("queued-3", False)]
