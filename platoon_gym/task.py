@@ -290,10 +290,7 @@ class PlatoonTask:
         """``info`` of one platoon: per-truck arrays (new every call, as Gymnasium asks:
         its checker refuses two calls' arrays that share memory) and Python scalars."""
         b = self.batch
-        if b.counters[kernel.IDEAL_V2V, row]:  # every message arrives at once: nothing to read
-            links = (np.ones(self.n_trucks, dtype=bool), np.zeros(self.n_trucks))
-        else:
-            links = _links(b.memory[:, row], b.dt)
+        links = _links(b.memory[:, row], b.dt)
         return self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, b.state[:, row].copy(),
                               b.trucks[: len(TRUCK_PARAMETER_NAMES), row].copy(),
                               float(b.platoon[kernel.DISTURBANCE, row]), self.flags[:, row].tolist(),
