@@ -207,6 +207,17 @@ def test_shipped_policy_keeps_gaps_positive():
     assert not collided(ten) and ten.n_steps == 300
 
 
+@pytest.mark.skipif(not (SHIPPED / "model.zip").is_file(), reason="no shipped policy")
+def test_loading_a_policy_builds_no_optimiser():
+    """A loaded policy only predicts; a torch optimiser would import torch._dynamo (about
+    1.4 s of the default report). Checked in a fresh interpreter, where nothing imported it yet."""
+    script = ("import sys; from platoon_gym.train.policies import load_policy; "
+              f"p = load_policy({str(SHIPPED)!r}, dt=0.1); "
+              "print(type(p.model.optimizer).__name__, 'torch._dynamo' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["_NoOptimizer", "False"]
+
+
 def test_the_batched_training_env_gives_the_dummy_vec_env_s_episodes():
     """PlatoonSB3VecEnv with scenario draws, the PolicyIO layer and VecNormalize, as
     train.train builds it, against SB3's DummyVecEnv of gym.make envs with the same layers

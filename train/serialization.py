@@ -61,15 +61,25 @@ def algo_class(algo: str):
 # --- policies ----------------------------------------------------------------------------------
 
 
+class _NoOptimizer:
+    """The optimiser of a policy that only predicts. SB3 builds one with every policy,
+    and a torch optimiser's first construction imports torch._dynamo: 1.4 s of the
+    default report's 8 s."""
+
+    def __init__(self, params: Any, **kwargs: Any) -> None:
+        pass
+
+
 def build_policy(algo: str, policy_kwargs: Mapping[str, Any], observation_space: Any, action_space: Any,
                  use_sde: bool = False, policy: str = "MlpPolicy") -> Any:
     """The SB3 policy network ``algo`` builds for these spaces and constructor
     ``policy_kwargs`` (activation functions as classes, see
-    :func:`train.hyperparameters.algo_kwargs`), with untrained weights."""
+    :func:`train.hyperparameters.algo_kwargs`), with untrained weights, for
+    prediction only: it has no optimiser."""
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
     cls = algo_class(algo)
-    kwargs = dict(policy_kwargs)
+    kwargs = {**policy_kwargs, "optimizer_class": _NoOptimizer, "optimizer_kwargs": {}}
     if algo in ("ppo", "sac"):  # what PPO passes and SAC adds to the policy's arguments
         kwargs["use_sde"] = bool(use_sde)
     network = cls.policy_aliases[policy](observation_space, action_space, lambda _progress: 0.0, **kwargs)
