@@ -82,7 +82,8 @@ class RowTrackedCopies:
 
     def written(self, generation: int, rows: np.ndarray) -> None:
         """Rows of the block of ``generation`` were written (while it was the owner's current one)."""
-        self._log.append((generation, np.asarray(rows, dtype=np.int64)))
+        if self._buffers:  # else no recycled buffer can need them: a first copy copies everything
+            self._log.append((generation, np.asarray(rows, dtype=np.int64)))
 
     def copy(self, source: np.ndarray, generation: int) -> np.ndarray:
         """A writable array equal to ``source``, the block of ``generation``; it becomes the

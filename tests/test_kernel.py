@@ -212,7 +212,17 @@ def test_row_tracked_copies_equal_their_source_and_never_change_what_is_held():
     assert len(copies._buffers) <= 3 and all(g > min(b[2] for b in copies._buffers) for g, _ in copies._log)
 
 
-@pytest.mark.parametrize("scale", [1e-3, 0.1, 0.5, 1.5, 4.0, 30.0])  # each Pade degree and the squarings@pytest.mark.parametrize("scale", [1e-3, 0.1, 0.5, 1.5, 4.0, 30.0])  # each Pade degree and the squarings
+def test_a_block_that_is_never_copied_keeps_no_log_of_its_writes():
+    """The single env never publishes its parameters: a million resets must not leave a
+    million entries behind."""
+    env = gym.make("PlatoonGym/Heterogeneous-v1")
+    env.reset(seed=0)
+    for _ in range(50):
+        env.reset()
+    assert env.unwrapped.task.batch._trucks_copies._log == []
+
+
+@pytest.mark.parametrize("scale", [1e-3, 0.1, 0.5, 1.5, 4.0, 30.0])  # each Pade degree and the squarings
 def test_matrix_exponential_matches_scipy_at_every_degree(scale):
     rng = np.random.default_rng(int(scale * 1000))
     for _ in range(5):
