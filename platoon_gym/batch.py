@@ -50,6 +50,19 @@ from platoon_gym.schema import (MEMORY_ROWS, NOISY_MEASUREMENTS, PLATOON_FIELDS,
                                  TRUCK_PARAMETER_NAMES)
 
 
+_NO_NOISE = np.zeros(len(NOISY_MEASUREMENTS))  # writable: numba compiles read-only arguments anew
+
+
+def row_index(rows: np.ndarray) -> np.ndarray | slice:
+    """``rows`` (int array) as an index of the batch axis: a slice for one row, which numpy
+    reads and writes through several times faster than an index array (the single env
+    resets one row)."""
+    if rows.size == 1:
+        row = int(rows[0])
+        return slice(row, row + 1)
+    return rows
+
+
 class PlatoonBatch:
     """State and parameters of ``n_platoons`` platoons of ``n_trucks`` trucks."""
 
@@ -140,19 +153,20 @@ class PlatoonBatch:
         (int64 seeds; None: the rows draw nothing while stepping)."""
         rows = np.asarray(rows, dtype=np.int64)
         state, trucks = self._writable("state"), self._writable("trucks")
-        noise = np.zeros(len(NOISY_MEASUREMENTS)) if noise_std is None else np.asarray(noise_std, dtype=np.float64)
+        noise = _NO_NOISE if noise_std is None else np.asarray(noise_std, dtype=np.float64)
         start = kernel.start_rows_parallel if rows.size >= kernel.PARALLEL_RESETS else kernel.start_rows
         start(rows, realised.values, realised.gains, v_ref, initial_spacing_error, int(loss_model), noise, state,
               self.memory, self.messages, trucks, self.platoon, self.counters, self.leader, self.dt)  # fmt: skip
         self._trucks_copies.written(self._trucks_generation, rows)
-        self.counters[kernel.DRAWS, rows] = streams is not None
+        index = row_index(rows)
+        self.counters[kernel.DRAWS, index] = streams is not None
         if streams is not None:
-            self.counters[kernel.STREAM, rows] = streams
-        self.permutation[rows] = realised.permutation
-        self.has_params[rows] = True
-        self._set_disturbances(rows, disturbances)
+            self.counters[kernel.STREAM, index] = streams
+        self.permutation[index] = realised.permutation
+        self.has_params[index] = True
+        self._set_disturbances(rows, index, disturbances)
 
-    def _set_disturbances(self, rows: np.ndarray, disturbances: Sequence[Disturbance]) -> None:
+    def _set_disturbances(self, rows: np.ndarray, index: np.ndarray | slice, disturbances: Sequence[Disturbance]) -> None:
         """Each row's disturbance table and switching instants (kept when a row gets the
         disturbance it already holds), and its first instant after t = 0."""
         fresh = [(row, d) for row, d in zip(rows.tolist(), disturbances) if self._disturbance[row] is not d]
@@ -179,7 +193,7 @@ class PlatoonBatch:
                 self.switch_times[row, times.size:] = np.inf
                 self._first_switch[row] = int(np.count_nonzero(times <= eps))  # instants at t = 0 are behind
                 self._disturbance[row] = d
-        self.counters[kernel.SWITCH_NEXT, rows] = self._first_switch[rows]
+        self.counters[kernel.SWITCH_NEXT, index] = self._first_switch[index]
 
     # --- views -------------------------------------------------------------------------------
 

@@ -82,6 +82,17 @@ class TaskConfig:
         """Whether a step can draw random numbers (lost messages, sensor noise)."""
         return self.platoon.extremes("v2v_loss")[1] > 0 or any(v > 0 for v in self.sensor_noise.values())
 
+    @functools.cached_property
+    def sensor_noise_std(self) -> np.ndarray:
+        """The sensor noise stds in schema.NOISY_MEASUREMENTS order. Not to be written:
+        it stays writable because numba compiles a read-only array argument anew."""
+        return np.array([self.sensor_noise[q] for q in NOISY_MEASUREMENTS], dtype=np.float64)
+
+    @functools.cached_property
+    def loss_model_index(self) -> int:
+        """The index of v2v_loss_model in schema.LOSS_MODELS."""
+        return LOSS_MODELS.index(self.v2v_loss_model)
+
     def shared(self) -> tuple:
         """The settings all rows of one batch must agree on (:data:`ROW_SHARED`)."""
         return (self.platoon.n_trucks, self.platoon.leader_saturation, self.dt, self.control, self.follower_baseline)

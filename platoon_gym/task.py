@@ -16,7 +16,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from platoon_gym import kernel
-from platoon_gym.batch import PlatoonBatch
+from platoon_gym.batch import PlatoonBatch, row_index
 from platoon_gym.buffers import BufferPool
 from platoon_gym.config import TaskConfig, check_reset_options
 from platoon_gym.draws import generator_handles
@@ -25,7 +25,7 @@ from platoon_gym.observation import N_FEATURES
 from platoon_gym.params import realise_rows
 from platoon_gym.rewards import REWARD_TERMS
 from platoon_gym.scenarios import check_scenario, draws_from_generator, make_scenario
-from platoon_gym.schema import LOSS_MODELS, MEMORY_ROWS, NOISY_MEASUREMENTS, STATE_FIELD_NAMES, TRUCK_PARAMETER_NAMES
+from platoon_gym.schema import MEMORY_ROWS, STATE_FIELD_NAMES, TRUCK_PARAMETER_NAMES
 
 #: |u_1| beyond this [m/s^2] means the leader's controller has wound up
 #: (docs/model.md section 3: gains (18) with tau_1 < 1/3 under tight limits); the episode ends.
@@ -115,15 +115,18 @@ class PlatoonTask:
         handles = self._generator_handles(rows, rngs)
         m = self.n_trucks
         for cfg, choice, members in groups:
-            generators = [rngs[k] for k in members.tolist()]
-            realised = realise_rows(cfg.platoon, generators, handles[members])
+            if len(groups) == 1:  # members is every position, in order
+                group_rows, generators, group_handles = rows, list(rngs), handles
+            else:
+                group_rows, generators, group_handles = rows[members], [rngs[k] for k in members.tolist()], handles[members]
+            realised = realise_rows(cfg.platoon, generators, group_handles)
             if not self._warned_leader_zero and realised.gains[0, 2] > 1.0:  # k3 > 1: see the warning
                 self._warn_if_leader_non_minimum_phase(realised.gains[0], realised.values[kernel.TAU, 0, 0],
                                                        realised.values[kernel.H, 0, 0])  # fmt: skip
             disturbances = self._scenarios(choice, generators)
             errors = np.zeros((members.size, m))
             if cfg.control == "ego" or cfg.initial_spacing_error_std > 0:
-                for k, (row, rng) in enumerate(zip(rows[members].tolist(), generators)):
+                for k, (row, rng) in enumerate(zip(group_rows.tolist(), generators)):
                     if cfg.control == "ego":
                         self.controlled[row, 0] = int(rng.integers(1, m)) if cfg.ego == "random" else int(cfg.ego)
                     if cfg.initial_spacing_error_std > 0:
@@ -132,15 +135,15 @@ class PlatoonTask:
             if cfg.draws_while_stepping:
                 streams = np.array([rng.integers(_INT64.min, _INT64.max, dtype=np.int64, endpoint=True)
                                     for rng in generators], dtype=np.int64)  # fmt: skip
-            self.batch.set_rows(rows[members], realised, np.full(members.size, cfg.platoon.v_ref), disturbances,
-                                errors, LOSS_MODELS.index(cfg.v2v_loss_model),
-                                [cfg.sensor_noise[q] for q in NOISY_MEASUREMENTS], streams)  # fmt: skip
+            self.batch.set_rows(group_rows, realised, np.full(members.size, cfg.platoon.v_ref), disturbances,
+                                errors, cfg.loss_model_index, cfg.sensor_noise_std, streams)  # fmt: skip
+        index = row_index(rows)
         if self.follower_state is not None:
-            self.follower_state[rows] = 0.0
-        self.flags[:, rows] = False
-        self.scores[:, rows] = 0.0
+            self.follower_state[index] = 0.0
+        self.flags[:, index] = False
+        self.scores[:, index] = 0.0
         if self.agent_rewards:
-            self.agent_terms[:, rows] = 0.0
+            self.agent_terms[:, index] = 0.0
         obs = self.last_obs if obs_in_place else self._obs_pool.copy(self.last_obs)  # the last one may be held
         b = self.batch
         kernel.observe_rows(rows, b.state, b.memory, b.messages, b.trucks, b.platoon, b.counters, self.controlled, obs,
@@ -153,7 +156,7 @@ class PlatoonTask:
             if self._generator_of_row[row] is not rng:
                 self._generator_of_row[row] = rng
                 self._handles[row] = generator_handles([rng])[0]
-        return self._handles[rows]
+        return self._handles[row_index(rows)]
 
     def _groups(self, rows: np.ndarray, options: Sequence[Mapping[str, Any] | None]) -> list[tuple]:
         """(TaskConfig, scenario choice, positions in ``rows``) of each group of rows that
@@ -188,13 +191,15 @@ class PlatoonTask:
         """The disturbance of each of ``rngs``' episodes: drawn from each, or one compiled
         once for a scenario that draws nothing."""
         name, parameters, key = choice
+        cached = self._scenario_cache.get(key)  # only scenarios that draw nothing are kept
+        if cached is not None:
+            return [cached] * len(rngs)
         if draws_from_generator(name):
             return [make_scenario(name, dict(parameters), rng) for rng in rngs]
-        if key not in self._scenario_cache:
-            if len(self._scenario_cache) >= _SCENARIO_CACHE_SIZE:
-                self._scenario_cache.clear()
-            self._scenario_cache[key] = make_scenario(name, dict(parameters), rngs[0])
-        return [self._scenario_cache[key]] * len(rngs)
+        if len(self._scenario_cache) >= _SCENARIO_CACHE_SIZE:
+            self._scenario_cache.clear()
+        self._scenario_cache[key] = compiled = make_scenario(name, dict(parameters), rngs[0])
+        return [compiled] * len(rngs)
 
     def _warn_if_leader_non_minimum_phase(self, gains: np.ndarray, tau: float, h: float) -> None:
         gains, tau, h = LeaderGains(*gains.tolist()), float(tau), float(h)
@@ -281,7 +286,7 @@ class PlatoonTask:
             trucks = trucks[:parameters]
         else:
             state, trucks = b.state[:, rows].copy(), b.trucks[:parameters, rows].copy()
-        links = _links(b.memory[:, rows], b.dt)
+        links = _links(b.memory, rows, b.dt)
         return self._assemble(b.time[rows], state, trucks, b.platoon[kernel.DISTURBANCE, rows].copy(),
                               self.flags[:, rows].copy(), self.scores[:, rows].copy(), self.controlled[rows, 0] + 1,
                               links)  # fmt: skip
@@ -290,7 +295,7 @@ class PlatoonTask:
         """``info`` of one platoon: per-truck arrays (new every call, as Gymnasium asks:
         its checker refuses two calls' arrays that share memory) and Python scalars."""
         b = self.batch
-        links = _links(b.memory[:, row], b.dt)
+        links = _links(b.memory, row, b.dt)
         return self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, b.state[:, row].copy(),
                               b.trucks[: len(TRUCK_PARAMETER_NAMES), row].copy(),
                               float(b.platoon[kernel.DISTURBANCE, row]), self.flags[:, row].tolist(),
@@ -313,10 +318,10 @@ class PlatoonTask:
         return info
 
 
-def _links(memory: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(delivered, age [s]) per truck of ``memory`` rows (..., trucks); the leader, which
-    receives nothing, counts as delivered with age 0 (comm.start_row keeps it so)."""
-    return memory[_DELIVERED] > 0, memory[_HELD_AGE] * dt
+def _links(memory: np.ndarray, rows: np.ndarray | slice | int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(delivered, age [s]) per truck of the batch's ``rows`` of ``memory``; the leader,
+    which receives nothing, counts as delivered with age 0 (comm.start_row keeps it so)."""
+    return memory[_DELIVERED, rows] > 0, memory[_HELD_AGE, rows] * dt
 
 
 def _read_only(view: np.ndarray) -> np.ndarray:
