@@ -301,6 +301,7 @@ def _draw_and_order(handles, values, permutation, drawn, bounds, shuffle_order, 
     n, m = permutation.shape
     gains = np.empty((n, 3))
     unit = np.empty(drawn.size * m)
+    key, column = np.empty(m - first), np.empty(m)  # scratch: allocated once, not per row and parameter
     for row in range(n):
         for i in range(m):
             permutation[row, i] = i
@@ -316,15 +317,15 @@ def _draw_and_order(handles, values, permutation, drawn, bounds, shuffle_order, 
             for i in range(m):
                 values[_U_MIN, row, i] = -values[_U_MAX, row, i]
         if order == _ASCENDING or order == _DESCENDING:
-            key = values[_TAU, row, first:].copy()
-            if order == _DESCENDING:
-                key = -key
+            sign = -1.0 if order == _DESCENDING else 1.0
+            for i in range(m - first):
+                key[i] = sign * values[_TAU, row, first + i]
             sorted_index = np.argsort(key, kind="mergesort")
             for i in range(m - first):
                 permutation[row, first + i] = first + sorted_index[i]
         if order != _AS_GIVEN:
             for p in range(values.shape[0]):
-                column = values[p, row].copy()
+                column[:] = values[p, row]
                 for i in range(m):
                     values[p, row, i] = column[permutation[row, i]]
         gains[row, 0], gains[row, 1], gains[row, 2] = gains_matching(values[_TAU, row, 0], values[_H, row, 0], c2, c1, c0)
