@@ -55,6 +55,13 @@ class BufferPool:
             self._buffers.pop(0)
         return self._hand_out(len(self._buffers) - 1, raw, shape, dtype)
 
+    def empty_like(self, array: np.ndarray) -> np.ndarray:
+        """:meth:`empty` of ``array``'s shape and dtype; a small one directly (the single
+        env's observation: the pool's bookkeeping cost a microsecond of its 12 us step)."""
+        if array.nbytes < MIN_POOLED_BYTES:
+            return np.empty_like(array)
+        return self.empty(array.shape, array.dtype)
+
     def _hand_out(self, k: int, raw: np.ndarray, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
         flat = np.frombuffer(memoryview(raw), dtype=dtype)  # every array derived from it refers to it
         self._buffers[k] = (raw, weakref.ref(flat))

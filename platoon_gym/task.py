@@ -231,7 +231,7 @@ class PlatoonTask:
                 self.follower_obs, state=self.follower_state, deterministic=True
             )
             base = np.ascontiguousarray(base, dtype=np.float64)
-        obs = self._obs_pool.empty(self.last_obs.shape, np.float32)
+        obs = self._obs_pool.empty_like(self.last_obs)
         state = b.next_state_block()
         arguments = self._arguments
         if arguments[0] != b.layout_version:
