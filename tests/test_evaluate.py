@@ -23,8 +23,12 @@ from platoon_gym.baselines import make_baseline
 from platoon_gym.env import PlatoonEnv
 from platoon_gym.metrics import episode_metrics
 from platoon_gym.rollout import rollout
+from platoon_gym.train import case_runs
 from platoon_gym.train import evaluate as ev
+from platoon_gym.train import policy_specs
 from platoon_gym.train import suites
+from platoon_gym.train.batch_metrics import batch_episode_metrics
+from platoon_gym.train.batch_runner import EnvByEnv, batch_runner
 
 POLICIES = ["cacc", "static_feedback"]
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,7 +191,7 @@ def test_bad_policy_and_suite_give_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="unknown suite 'nope'.*default"):
         ev.evaluate(["cacc"], "nope", output=tmp_path / "y")
     with pytest.raises(ValueError, match="no policies"):
-        ev.load_policies([], dt=0.1)
+        policy_specs.load_policies([], dt=0.1)
     with pytest.raises(SystemExit, match="error: .*no_such_policy"):
         ev.main(["--policies", "no_such_policy", "--no-progress", "-o", str(tmp_path / "z")])
     assert not (tmp_path / "x").exists()
@@ -269,8 +273,8 @@ def test_defaults_find_local_pretrained_policies_and_overrides_apply(tmp_path):
         (tmp_path / name / "config.yaml").write_text(f"setup: {setup}\n")
     (tmp_path / "empty").mkdir()
     # only local policies drive the default suite's 10-truck platoons
-    assert ev.default_policies(tmp_path) == [*ev.DEFAULT_BASELINES, str(tmp_path / "ppo_local"),
-                                             ev.SAFE_PREFIX + str(tmp_path / "ppo_local")]
+    assert policy_specs.default_policies(tmp_path) == [*policy_specs.DEFAULT_BASELINES, str(tmp_path / "ppo_local"),
+                                                       policy_specs.SAFE_PREFIX + str(tmp_path / "ppo_local")]
     assert {c.seed for c in suites.suite_cases(suites.get_suite("quick", seeds=[3, 4]))} == {3, 4}
     # an override reaches the groups too, even those with lengths and seeds of their own
     perturbed = suites.suite_cases(suites.get_suite("beyond_perturbed", seeds=[7], n_trucks=[5]))
@@ -377,13 +381,13 @@ def test_case_groups_are_reported_row_by_row(tmp_path):
 
 
 def test_baseline_options_on_the_command_line():
-    policies = ev.load_policies(["static_feedback:margin=2", "cacc:layout=local", "static"], dt=0.1)
+    policies = policy_specs.load_policies(["static_feedback:margin=2", "cacc:layout=local", "static"], dt=0.1)
     assert list(policies) == ["static_feedback+2m", "cacc_v2v", "static_feedback"]
     assert policies["static_feedback+2m"].margin == 2.0 and policies["cacc_v2v"].layout == "local"
     with pytest.raises(ValueError, match="policy 'static_feedback:margin'.*OPTION=VALUE"):
-        ev.load_policies(["static_feedback:margin"], dt=0.1)
+        policy_specs.load_policies(["static_feedback:margin"], dt=0.1)
     with pytest.raises(ValueError, match="unknown option.*marg"):
-        ev.load_policies(["static_feedback:marg=2"], dt=0.1)
+        policy_specs.load_policies(["static_feedback:marg=2"], dt=0.1)
 
 
 # --- batched evaluation = one env per case ----------------------------------------------------------
@@ -425,9 +429,9 @@ def test_batched_evaluation_equals_one_env_per_case(tmp_path, monkeypatch):
                                                      env={"n_trucks": 3, "tau": [1.0, 0.6, 1.2], "h": 0.5})),
                          figure_cases=("emergency_brake/descending_even_h0.3/weak_followers/n3/s0",))
     specs = ["cacc", "acc", str(ROOT / "pretrained" / "ppo_local_heterogeneous"), str(tmp_path / "central.zip")]
-    monkeypatch.setattr(ev, "MAX_BATCH_ROWS", 5)
+    monkeypatch.setattr(case_runs, "MAX_BATCH_ROWS", 5)
     cases = suites.suite_cases(suite)
-    assert [len(rows) for _, rows in ev.case_batches(cases, suite.dt)] == [5, 5, 5, 1] * 2  # 16 per length
+    assert [len(rows) for _, rows in case_runs.case_batches(cases, suite.dt)] == [5, 5, 5, 1] * 2  # 16 per length
     batched = ev.evaluate(specs, suite, output=tmp_path / "batched", gifs=False, trust_model_code=True)
     sequential = ev.evaluate(specs, suite, output=tmp_path / "sequential", gifs=False, batched=False,
                              trust_model_code=True)
@@ -490,8 +494,8 @@ def test_env_by_env_predict_equals_each_env_alone(tmp_path, setup):
         PPO("MlpPolicy", PlatoonEnv(n_trucks=4), n_steps=16, batch_size=16, seed=1, device="cpu").save(tmp_path / "c")
         policy = load_policy(str(tmp_path / "c.zip"), dt=0.1, trust=True)
         lengths = (4,)
-    runner = ev.batch_runner(policy)
-    assert isinstance(runner, ev.EnvByEnv) and runner._layers is not None  # the direct path, not the fallback
+    runner = batch_runner(policy)
+    assert isinstance(runner, EnvByEnv) and runner._layers is not None  # the direct path, not the fallback
     whole_batch_differs = False
     for n_trucks in lengths:
         for obs in _observations(n_trucks, n_envs=37, steps=20):
@@ -577,12 +581,12 @@ def test_batch_episode_metrics_equal_each_episodes_own():
     result = batch_rollout(make_baseline("acc", dt=0.1), per_env_kwargs=[suites.case_env_kwargs(c, 0.1) for c in cases],
                            seeds=[c.seed for c in cases], n_trucks=4, dt=0.1, label="acc")
     assert len(set(result.lengths.tolist())) > 2
-    for i, metrics in enumerate(ev.batch_episode_metrics(result)):
+    for i, metrics in enumerate(batch_episode_metrics(result)):
         assert _same_episode(metrics, episode_metrics(result.episode(i))) and metrics["label"] == "acc", cases[i]
     broken = result.trajectory.acceleration.copy()
     broken[3, 5, 2] = np.nan
     spoilt = BatchRollout(dataclasses.replace(result.trajectory, acceleration=broken), result.lengths)
-    metrics = ev.batch_episode_metrics(spoilt)
+    metrics = batch_episode_metrics(spoilt)
     assert metrics[3] is None and all(m is not None for k, m in enumerate(metrics) if k != 3)
     with pytest.raises(ValueError, match="non-finite values of a"):
         episode_metrics(spoilt.episode(3))

@@ -19,7 +19,8 @@ import platoon_gym  # noqa: F401
 
 pytest.importorskip("stable_baselines3")
 
-from platoon_gym.train.evaluate import PRETRAINED_DIR, evaluate, main  # noqa: E402
+from platoon_gym.train.evaluate import evaluate, main  # noqa: E402
+from platoon_gym.train.policy_specs import PRETRAINED_DIR  # noqa: E402
 
 try:
     import ray  # noqa: F401

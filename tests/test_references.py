@@ -14,8 +14,10 @@ from platoon_gym.baselines import make_baseline
 from platoon_gym.env import PlatoonEnv
 from platoon_gym.optimum import episode_cost
 from platoon_gym.rollout import rollout
+from platoon_gym.train import case_runs, policy_specs
 from platoon_gym.train import evaluate as ev
 from platoon_gym.train import suites
+from platoon_gym.train.batch_runner import EnvByEnv, batch_runner
 from platoon_gym.train.references import OPTIMUM, add_costs, cost_ratio_rows, episode_cost_of, optimum_records
 from platoon_gym.wrappers import SafePolicy
 
@@ -28,7 +30,7 @@ def test_the_cost_of_a_record_is_the_episode_cost_of_its_trajectory():
     """J = -return for an episode without a collision (the collision term is zero at every step)."""
     env = PlatoonEnv(**suites.case_env_kwargs(SATURATED, DT))
     traj = rollout(env, make_baseline("static_feedback", dt=DT), seed=SATURATED.seed)
-    record, _ = ev.run_case(SATURATED, make_baseline("static_feedback", dt=DT), "static_feedback", DT)
+    record, _ = case_runs.run_case(SATURATED, make_baseline("static_feedback", dt=DT), "static_feedback", DT)
     assert not record["collided"]
     assert episode_cost_of(record) == pytest.approx(float(np.sum(episode_cost(traj))), rel=1e-12)
 
@@ -39,7 +41,7 @@ def test_no_collision_free_policy_beats_the_optimum_and_the_optimum_is_one():
     assert [r["status"] for r in records] == ["ok"] * 3 and all(not r["collided"] for r in records)
     for name in ("static_feedback", "cacc", "mpc"):
         for case in cases:
-            records.append(ev.run_case(case, make_baseline(name, dt=DT), name, DT)[0])
+            records.append(case_runs.run_case(case, make_baseline(name, dt=DT), name, DT)[0])
     add_costs(records)
     for r in records:
         if r["policy"] == OPTIMUM:
@@ -77,21 +79,21 @@ def test_the_optimum_row_reports_a_missing_solver_as_its_error(monkeypatch):
 
 
 def test_a_safe_spec_is_its_policy_behind_the_safety_filter():
-    policies = ev.load_policies(["safe:static_feedback", "safe:" + str(ROOT / "pretrained" / "ppo_local_heterogeneous")],
+    policies = policy_specs.load_policies(["safe:static_feedback", "safe:" + str(ROOT / "pretrained" / "ppo_local_heterogeneous")],
                                 dt=DT)
     assert list(policies) == ["static_feedback+safety_filter", "ppo_local_heterogeneous+safety_filter"]
     assert all(isinstance(p, SafePolicy) for p in policies.values())
-    runner = ev.batch_runner(policies["ppo_local_heterogeneous+safety_filter"])
-    assert isinstance(runner, SafePolicy) and isinstance(runner.policy, ev.EnvByEnv)
+    runner = batch_runner(policies["ppo_local_heterogeneous+safety_filter"])
+    assert isinstance(runner, SafePolicy) and isinstance(runner.policy, EnvByEnv)
     with pytest.raises(ValueError, match="'safe:no_such_policy'"):
-        ev.load_policies(["safe:no_such_policy"], dt=DT)
+        policy_specs.load_policies(["safe:no_such_policy"], dt=DT)
 
 
 def test_the_default_policies_hold_the_mpcs_and_each_local_learned_policy_with_and_without_the_filter():
-    specs = ev.default_policies()
+    specs = policy_specs.default_policies()
     assert "mpc" in specs and "mpc:layout=local" in specs
-    learned = [s for s in specs if "pretrained" in s and not s.startswith(ev.SAFE_PREFIX)]
-    assert learned and all(ev.SAFE_PREFIX + s in specs for s in learned)
+    learned = [s for s in specs if "pretrained" in s and not s.startswith(policy_specs.SAFE_PREFIX)]
+    assert learned and all(policy_specs.SAFE_PREFIX + s in specs for s in learned)
 
 
 def test_the_report_holds_the_optimum_rows_and_the_cost_figure(tmp_path):

@@ -14,7 +14,7 @@ Ctrl-C stops the run and writes the report of what is done, flagged partial.
 
 Batches: the cases that can share a batch (the same :data:`platoon_gym.config.ROW_SHARED`
 settings, in practice the same length) run per policy as rows of
-:func:`platoon_gym.batch_rollout.batch_rollout`, at most :data:`MAX_BATCH_ROWS`
+:func:`platoon_gym.batch_rollout.batch_rollout`, at most :data:`train.case_runs.MAX_BATCH_ROWS`
 at a time, and every frequency sweep as batches too; a row equals the single
 env's episode, so the numbers are those of one env per case (``batched=False``
 runs it so). A second process (:mod:`train.jobs`) takes what needs no learned
@@ -36,10 +36,8 @@ beyond the analytic controllers (train/BEYOND_BASELINES.md).
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import functools
-import inspect
 import json
 import os
 import sys
@@ -47,196 +45,22 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-import numpy as np
-import yaml
-
-from platoon_gym.baselines.policy import validate_observation
-from platoon_gym.batch_rollout import BatchRollout, batch_rollout
-from platoon_gym.config import ROW_SHARED
 from platoon_gym.env import PlatoonEnv
-from platoon_gym.frequency_response import FrequencyResponse, empirical_string_gain, empirical_string_gains
-from platoon_gym.metrics import (DEFAULT_NOISE_FLOORS, FIRST_PAIR, NORMS, QUANTITIES, collided, control_effort,
-                                  energy_arrays, energy_record, episode_metrics, head_to_tail_ratio, jerk_rms,
-                                  minimum_gap, pair_ratios, peak, saturation_fraction, spacing_error_peak,
-                                  spacing_error_rms)
-from platoon_gym.observation import N_FEATURES
-from platoon_gym.rollout import rollout
-from platoon_gym.schema import INPUT_FIELDS, SAMPLED_FIELDS
+from platoon_gym.frequency_response import FrequencyResponse, empirical_string_gain
 from platoon_gym.train import report
 from platoon_gym.train.atomic import signals_deferred
+from platoon_gym.train.batch_runner import batch_runner
+from platoon_gym.train.case_runs import batch_job, case_batches, error_record, run_case, sweep_group_responses, sweep_groups
 from platoon_gym.train.jobs import Job, Jobs
 from platoon_gym.train.policies import LearnedPolicy, load_policy
+from platoon_gym.train.policy_specs import DEFAULT_BASELINES, default_policies, load_policies
 from platoon_gym.train.ray_cluster import MissingExtraError, RayAddressError
 from platoon_gym.train.ray_jobs import RayJobs
-from platoon_gym.train.report import json_safe
 from platoon_gym.train.references import OPTIMUM, add_costs, optimum_records
+from platoon_gym.train.report import json_safe
 from platoon_gym.train.report_folder import check_report_folder, prepare_report_folder
 from platoon_gym.train.run_folder import interrupt_on_signals, restore_signals
 from platoon_gym.train.suites import SUITES, Case, Suite, Sweep, case_env_kwargs, get_suite, suite_cases
-from platoon_gym.trajectory import PER_STEP_FIELDS, Trajectory
-from platoon_gym.wrappers import SafePolicy
-from platoon_gym.vector_env import env_config
-
-#: analytic baselines evaluated by default; pretrained runs found by :func:`default_policies` are added
-DEFAULT_BASELINES = ("cacc", "static_feedback", "acc", "mpc", "mpc:layout=local")
-#: a spec ``safe:SPEC`` is SPEC's policy behind the safety filter (platoon_gym.wrappers.SafePolicy)
-SAFE_PREFIX = "safe:"
-PRETRAINED_DIR = Path(__file__).resolve().parents[1] / "pretrained"
-
-
-def default_policies(pretrained_dir: Path | str | None = PRETRAINED_DIR) -> list[str]:
-    """:data:`DEFAULT_BASELINES` plus every *local* policy under ``pretrained_dir``
-    (a folder with model.zip whose config.yaml says ``setup: local``): the default
-    suite runs 10-truck platoons, which only a local policy can drive. Centralised
-    policies (e.g. pretrained/ppo_centralised_weak_followers, see
-    train/BEYOND_BASELINES.md) are evaluated when named with --policies."""
-    specs = list(DEFAULT_BASELINES)
-    root = Path(pretrained_dir) if pretrained_dir is not None else None
-    if root is not None and root.is_dir():
-        for folder in sorted(root.iterdir()):
-            config = folder / "config.yaml"
-            if (folder / "model.zip").is_file() and config.is_file():
-                if (yaml.safe_load(config.read_text()) or {}).get("setup") == "local":
-                    specs += [str(folder), SAFE_PREFIX + str(folder)]  # with and without the safety filter
-    return specs
-
-
-# --- policies -----------------------------------------------------------------------------
-
-
-def load_policies(specs: Sequence[str], dt: float, trust: bool = False) -> dict[str, Any]:
-    """Policy objects by display name, resolved with :func:`platoon_gym.train.policies.load_policy`
-    (baseline names and run folders / model.zip files; ``trust``: also files that would run code,
-    see its docstring); raises ValueError naming a bad spec."""
-    if not specs:
-        raise ValueError("no policies to evaluate: pass at least one baseline name or model path")
-    policies: dict[str, Any] = {}
-    for spec in specs:
-        try:
-            safe = str(spec).startswith(SAFE_PREFIX)
-            policy = load_policy(str(spec)[len(SAFE_PREFIX):] if safe else spec, dt=dt, trust=trust)
-            if safe:
-                policy = SafePolicy(policy, dt=dt)
-        except Exception as exc:  # any failure to load is the spec's fault here: say which one
-            from platoon_gym.baselines import BASELINE_NAMES
-
-            path_like = "/" in str(spec) or str(spec).endswith(".zip")
-            hint = "" if path_like else f" (baselines: {', '.join(BASELINE_NAMES)})"
-            raise ValueError(f"policy {spec!r}: {exc}{hint}") from None
-        name = str(getattr(policy, "name", "") or Path(spec).name)
-        base, k = name, 2
-        while name in policies:
-            name, k = f"{base}#{k}", k + 1
-        policies[name] = policy
-    return policies
-
-
-class EnvByEnv:
-    """A learned policy's ``predict`` on a batch of envs that gives every env the actions it gets alone.
-
-    torch's float32 matmul (MKL on CPU) rounds a row's result differently with the number of rows in the
-    call: the one-output layer of a local policy for any count, every layer for a one-row call (a
-    centralised policy's single env). So the whole batch in one network call would not reproduce the
-    numbers of one env at a time; here each env's rows go through the network in a call of their own,
-    with the single env's shape. For SB3's Gaussian actor-critic (PPO, A2C) with a plain MLP the layers
-    are called directly, as the torch functions their modules call (SB3's ``predict`` costs ~0.2 ms a
-    call, a module call more than these small products; deterministic, SB3's action is the actor's mean,
-    clipped to the action space, as here); any other model calls the policy's ``predict`` once per env.
-    The analytic baselines compute row by row in numpy and need no wrapper.
-    """
-
-    stateful = False
-
-    def __init__(self, policy: LearnedPolicy) -> None:
-        self.policy = policy
-        self.name = policy.name
-        # a run folder loads as the SB3 policy itself; a trusted bare zip as the algorithm holding it
-        self._actor = getattr(policy.model, "policy", policy.model)
-        self._layers = self._plain_layers(self._actor)
-
-    @staticmethod
-    def _plain_layers(sb3: Any) -> list[tuple[Callable, tuple]] | None:
-        """The actor's layers in call order (forward_actor's policy_net, then action_net) as (torch function,
-        its parameters) when the deterministic action is exactly action_net(policy_net(flatten(obs))) of plain
-        Linear / Tanh / ReLU modules without hooks; else None."""
-        import torch as th
-        from stable_baselines3.common.distributions import DiagGaussianDistribution
-        from stable_baselines3.common.policies import ActorCriticPolicy
-        from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
-
-        if not (isinstance(sb3, ActorCriticPolicy) and isinstance(sb3.action_dist, DiagGaussianDistribution)
-                and not sb3.use_sde and not sb3.squash_output and type(sb3.pi_features_extractor) is FlattenExtractor
-                and type(sb3.mlp_extractor) is MlpExtractor and type(sb3.mlp_extractor.policy_net) is th.nn.Sequential):
-            return None
-        layers = []
-        for module in [*sb3.mlp_extractor.policy_net, sb3.action_net]:
-            if module._forward_hooks or module._forward_pre_hooks:
-                return None
-            if type(module) is th.nn.Linear and module.bias is not None:
-                # what F.linear calls for a 2-D input with a bias (ATen's linear), without its per-call transpose
-                layers.append((lambda h, bias, weight_t, addmm=th.addmm: addmm(bias, h, weight_t),
-                               (module.bias, module.weight.t())))
-            elif type(module) is th.nn.Linear:
-                layers.append((th.nn.functional.linear, (module.weight, None)))
-            elif type(module) is th.nn.Tanh:
-                layers.append((th.tanh, ()))
-            elif type(module) is th.nn.ReLU and not module.inplace:
-                layers.append((th.relu, ()))
-            else:
-                return None
-        return layers
-
-    def __repr__(self) -> str:
-        return repr(self.policy)
-
-    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, None]:
-        obs = np.asarray(observation)
-        policy = self.policy
-        if obs.ndim != 3:  # one env (or a shape the policy itself rejects)
-            return policy.predict(observation, state, episode_start, deterministic)
-        wrong_length = policy.setup != "local" and obs.shape[-2] != policy.n_followers
-        if self._layers is None or not deterministic or wrong_length:  # wrong_length: the policy's own error
-            return np.stack([policy.predict(one, None, None, deterministic)[0] for one in obs]), None
-        import torch as th
-
-        obs = validate_observation(obs)
-        # the rows of one env's network call: a local policy maps each follower row alone, but a single env
-        # calls it with all of its followers at once; a centralised one takes an env as one row
-        local = policy.setup == "local"
-        x = policy._network_input(obs.reshape(-1, 1 if local else policy.n_followers, N_FEATURES))  # elementwise
-        actor = self._actor
-        if actor.training:  # as SB3's predict (set_training_mode walks every module: only when needed)
-            actor.set_training_mode(False)
-        with th.no_grad():
-            # flattening is a reshape: done once for all rows; each env's slice then runs the network alone
-            features = th.flatten(th.as_tensor(x, device=actor.device).float(), start_dim=1)
-            means = []
-            for h in features.split(obs.shape[1] if local else 1):
-                for layer, parameters in self._layers:
-                    h = layer(h, *parameters)
-                means.append(h)
-        space = actor.action_space
-        network = np.clip(th.cat(means).cpu().numpy().reshape((-1, *space.shape)), space.low, space.high)
-        return np.asarray(policy.io.env_action(network.reshape(obs.shape[:-1]), obs), dtype=np.float64), None
-
-
-def batch_runner(policy: Any) -> Any:
-    """The object whose batched ``predict`` equals ``policy``'s env by env (:class:`EnvByEnv` for a learned policy,
-    also behind the safety filter)."""
-    if isinstance(policy, SafePolicy) and isinstance(policy.policy, LearnedPolicy):
-        runner = copy.copy(policy)
-        runner.policy = EnvByEnv(policy.policy)
-        return runner
-    return EnvByEnv(policy) if isinstance(policy, LearnedPolicy) else policy
-
-
-# --- the run ------------------------------------------------------------------------------
-
-#: rows of one batch at most: a group of cases larger than this runs as several batches, so that the progress
-#: bar moves and an interrupt loses little; the recorded trajectories of a batch take
-#: rows x steps x trucks x 12 float64 (128 x 401 x 10 x 12 x 8 B = 49 MB)
-MAX_BATCH_ROWS = 128
 
 
 @dataclasses.dataclass
@@ -259,162 +83,6 @@ class Evaluation:
     # report jobs queued during the run (train.jobs): ("timeseries", policy, case id) -> figure job,
     # "animations" -> {policy: animation job}; write_report waits for them
     pending: dict[Any, Any] = dataclasses.field(default_factory=dict)
-
-
-def case_record(case: Case, name: str, traj: Any) -> dict[str, Any]:
-    """The record of one finished episode: case fields + :func:`episode_metrics` + the realised tau."""
-    return {"policy": name, "case": case.id, **dataclasses.asdict(case), "status": "ok", "error": "",
-            **episode_metrics(traj), "tau": np.asarray(traj.parameters["tau"]).tolist()}
-
-
-def error_record(case: Case, name: str, exc: Exception) -> dict[str, Any]:
-    """The record of an episode the policy could not drive."""
-    return {"policy": name, "case": case.id, **dataclasses.asdict(case), "status": "error",
-            "error": f"{type(exc).__name__}: {exc}"}
-
-
-def run_case(case: Case, policy: Any, name: str, dt: float, env: PlatoonEnv | None = None) -> tuple[dict, Any]:
-    """One episode in one env: (record = case fields + :func:`episode_metrics`, trajectory)."""
-    env = env if env is not None else PlatoonEnv(**case_env_kwargs(case, dt))
-    traj = rollout(env, policy, seed=case.seed, label=name)
-    return case_record(case, name, traj), traj
-
-
-def case_batches(cases: Sequence[Case], dt: float, max_rows: int | None = None) -> list[tuple[dict, list[int]]]:
-    """(shared PlatoonEnv arguments, indices into ``cases``) of every batch: the cases grouped by the
-    settings that the rows of one batch share (:data:`platoon_gym.config.ROW_SHARED`, as validated),
-    each group in suite order and cut into batches of at most ``max_rows`` (None: :data:`MAX_BATCH_ROWS`);
-    groups in order of first case. A case whose arguments are invalid raises here, as its env would."""
-    max_rows = MAX_BATCH_ROWS if max_rows is None else max_rows
-    if isinstance(max_rows, bool) or not isinstance(max_rows, (int, np.integer)) or max_rows < 1:
-        raise ValueError(f"max_rows must be an integer >= 1, got {max_rows!r}")
-    groups: dict[tuple, list[int]] = {}
-    for i, case in enumerate(cases):
-        groups.setdefault(env_config(case_env_kwargs(case, dt)).shared(), []).append(i)
-    return [(dict(zip(ROW_SHARED, shared)), rows[k : k + max_rows])
-            for shared, rows in groups.items() for k in range(0, len(rows), max_rows)]
-
-
-def _run_batch(policy: Any, name: str, cases: Sequence[Case], shared: dict, dt: float,
-               keep: set[str]) -> Iterable[tuple[dict[str, Any], Any]]:
-    """(record, trajectory or None) of every case of one batch, in order, the trajectory only for a case in
-    ``keep``: a policy that cannot drive the batch (e.g. a centralised one on another length) gives every case
-    an error record with its message."""
-    try:
-        result = batch_rollout(policy, per_env_kwargs=[case_env_kwargs(case, dt) for case in cases],
-                               seeds=[case.seed for case in cases], label=name, **shared)
-    except KeyboardInterrupt:
-        raise
-    except Exception as exc:
-        for case in cases:
-            yield error_record(case, name, exc), None
-        return
-    metrics = batch_episode_metrics(result)
-    tau = np.asarray(result.trajectory.parameters["tau"])
-    for i, case in enumerate(cases):
-        traj = result.episode(i) if case.id in keep or metrics[i] is None else None
-        try:
-            # an episode the batched metrics left out (non-finite signals): its own metrics raise its error
-            episode = metrics[i] if metrics[i] is not None else episode_metrics(traj)
-            record = {"policy": name, "case": case.id, **dataclasses.asdict(case), "status": "ok", "error": "",
-                      **episode, "tau": tau[i].tolist()}
-        except KeyboardInterrupt:
-            raise
-        except Exception as exc:  # metrics of this episode undefined: the one case fails, as in its own env
-            record, traj = error_record(case, name, exc), None
-        yield record, traj if case.id in keep else None
-
-
-def _batch_job(policy: Any, name: str, cases: Sequence[Case], shared: dict, dt: float,
-               keep: set[str]) -> list[tuple[dict[str, Any], Any]]:
-    """:func:`_run_batch` as a job (train.jobs), as a list: (record, trajectory) of every case, the trajectory
-    only for a case in ``keep`` (the others need not travel back from the worker)."""
-    return list(_run_batch(policy, name, cases, shared, dt, keep))
-
-
-def batch_episode_metrics(result: BatchRollout) -> list[dict[str, Any] | None]:
-    """:func:`platoon_gym.metrics.episode_metrics` of every episode of a batch, the same numbers computed
-    with the batched metric functions on the rows that ran the same number of steps at once (one call per
-    length instead of ~40 small ones per episode). None for an episode whose e, a or u is not finite
-    (its own episode_metrics raises the error)."""
-    t = result.trajectory
-    out: list[dict[str, Any] | None] = [None] * len(result)
-    lengths = np.asarray(result.lengths)
-    for k in np.unique(lengths):
-        rows = np.flatnonzero(lengths == k)
-        k = int(k)
-        sub = Trajectory(  # the rows of length k, cut as BatchRollout.episode cuts each of them
-            time=t.time[: k + 1], **{f: getattr(t, f)[rows, : k + 1] for f in SAMPLED_FIELDS},
-            **{f: getattr(t, f)[rows, :k] for f in (*INPUT_FIELDS, *PER_STEP_FIELDS)},
-            terminated=np.asarray(t.terminated)[rows], parameters={n: v[rows] for n, v in t.parameters.items()},
-            dt=t.dt, label=t.label)
-        for i, record in zip(rows, _same_length_metrics(sub, k)):
-            out[i] = record
-    return out
-
-
-#: episode_metrics' default string-stability tolerance, read from its signature so the two cannot part
-STRING_STABILITY_TOLERANCE = inspect.signature(episode_metrics).parameters["tolerance"].default
-
-
-def _same_length_metrics(traj: Trajectory, k: int) -> list[dict[str, Any] | None]:
-    """episode_metrics (default arguments) of each row of a batch whose rows all ran ``k`` steps."""
-    m = traj.gap.shape[-1]
-    signals = {"e": np.asarray(traj.spacing_error, float), "a": np.asarray(traj.acceleration, float),
-               "u": np.asarray(traj.u_commanded, float)}
-    finite = np.logical_and.reduce([np.all(np.isfinite(x), axis=(-2, -1)) for x in signals.values()])
-    ratios, pair_lists = {}, {}
-    for quantity in QUANTITIES:
-        for norm in NORMS:
-            key = f"{quantity}_{norm}"
-            ratios[key] = pair_ratios(signals[quantity], norm, DEFAULT_NOISE_FLOORS[quantity], FIRST_PAIR[quantity])
-            pair_lists[key] = [(i - 1, i) for i in range(FIRST_PAIR[quantity], m + 1)]
-    # string_stability's verdict: the first largest defined ratio in its order (quantity, norm, pair)
-    keys = [key for key in ratios for _ in pair_lists[key]]
-    pairs = [pair for key in ratios for pair in pair_lists[key]]
-    every = np.concatenate([ratios[key] for key in ratios], axis=-1)
-    undefined = np.isnan(every)
-    n_undefined = undefined.sum(axis=-1)
-    worst_index = np.argmax(np.where(undefined, -np.inf, every), axis=-1) if every.shape[-1] else None
-    e_peak, e_rms = spacing_error_peak(traj), spacing_error_rms(traj)
-    saturation, effort, jerk = saturation_fraction(traj), control_effort(traj), jerk_rms(traj)
-    a_peak, u_peak = peak(signals["a"]), peak(signals["u"])
-    tails = {f"head_to_tail_{q}_{norm}": head_to_tail_ratio(signals[q], norm, DEFAULT_NOISE_FLOORS[q]) if m >= 2
-             else np.full(len(finite), np.nan) for q in QUANTITIES for norm in NORMS}
-    gap, collision = minimum_gap(traj), collided(traj)
-    returns = np.sum(np.asarray(traj.reward, dtype=float), axis=-1)
-    energy = energy_arrays(traj)
-    out: list[dict[str, Any] | None] = []
-    for r in range(len(finite)):
-        if not finite[r]:
-            out.append(None)
-            continue
-        vacuous = every.shape[-1] == int(n_undefined[r])
-        worst = float("nan") if vacuous else float(every[r, worst_index[r]])
-        record: dict[str, Any] = {
-            "label": traj.label, "n_trucks": m, "n_steps": k, "dt": float(traj.dt),
-            "spacing_error_peak_max": float(np.max(e_peak[r, 1:], initial=0.0)),
-            "spacing_error_rms_max": float(np.max(e_rms[r, 1:], initial=0.0)),
-            "spacing_error_peak": e_peak[r].tolist(), "spacing_error_rms": e_rms[r].tolist(),
-            "acceleration_peak": a_peak[r].tolist(), "input_peak": u_peak[r].tolist(),
-        }
-        record.update({f"ratio_{key}": ratio[r].tolist() for key, ratio in ratios.items()})
-        record.update({key: float(tail[r]) for key, tail in tails.items()})
-        record.update({
-            "string_stable": bool(vacuous or worst <= 1.0 + STRING_STABILITY_TOLERANCE), "string_stability_vacuous":
-            vacuous, "worst_ratio": worst, "worst_ratio_quantity": "" if vacuous else keys[worst_index[r]],
-            "worst_ratio_pair": [] if vacuous else list(pairs[worst_index[r]]),
-            "n_undefined_ratios": int(n_undefined[r]), "minimum_gap": float(gap[r]), "collided": bool(collision[r]),
-            "terminated": bool(np.asarray(traj.terminated)[r]),
-            "saturation_fraction_max": float(np.max(saturation[r, 1:], initial=0.0)),
-            "saturation_fraction": saturation[r].tolist(),
-            "control_effort_max": float(np.max(effort[r, 1:], initial=0.0)), "control_effort": effort[r].tolist(),
-            "jerk_rms_max": float(np.max(jerk[r, 1:], initial=0.0)), "jerk_rms": jerk[r].tolist(),
-            "return": float(returns[r]),
-        })
-        record.update(energy_record(energy, r))
-        out.append(record)
-    return out
 
 
 def evaluate(
@@ -550,7 +218,7 @@ def _evaluate(policies: Sequence[str] | None, suite: str | Suite, suite_obj: Sui
                     batch = [cases[i] for i in rows]
                     for k, (name, runner) in enumerate(runners.items()):
                         job = early_batches.get((k, name, tuple(case.id for case in batch))) or jobs.submit(
-                            _batch_job, runner, name, batch, shared, suite_obj.dt, keep,
+                            batch_job, runner, name, batch, shared, suite_obj.dt, keep,
                             here=isinstance(loaded[name], LearnedPolicy))
                         batches[job] = (name, batch, shared)
                     if optimum:  # one QP per case, in the worker beside the episodes
@@ -628,7 +296,7 @@ def _queue_policy(jobs: Jobs, name: str, runner: Any, suite: Suite, gifs: bool, 
     for group in sweep_groups(suite.sweeps):
         first = group[0]
         queued["sweeps"].append(jobs.submit(
-            _sweep_group, [dict(sweep.env) for sweep in group], runner, first.omegas, amplitude=first.amplitude,
+            sweep_group_responses, [dict(sweep.env) for sweep in group], runner, first.omegas, amplitude=first.amplitude,
             dt=suite.dt, settle_time=first.settle_time, n_periods=first.n_periods,
             max_settle_time=first.max_settle_time, label=name, here=here))
     return queued
@@ -669,35 +337,9 @@ def _queue_baselines_early(jobs: Jobs, specs: Sequence[str], suite: Suite,
         batch = [cases[i] for i in rows]
         for i, (name, policy) in baselines.items():
             batches[(i, name, tuple(case.id for case in batch))] = jobs.submit(
-                _batch_job, policy, name, batch, shared, suite.dt, keep)
+                batch_job, policy, name, batch, shared, suite.dt, keep)
     queued = {i: _queue_policy(jobs, name, policy, suite, gifs, here=False) for i, (name, policy) in baselines.items()}
     return queued, batches
-
-
-def sweep_groups(sweeps: Sequence[Sweep]) -> list[list[Sweep]]:
-    """The suite's sweeps grouped by their settings (frequencies, amplitude, settle times, periods), in suite
-    order: a policy's sweeps of one group run in the same batches (:func:`empirical_string_gains`)."""
-    groups: dict[tuple, list[Sweep]] = {}
-    for sweep in sweeps:
-        key = (tuple(sweep.omegas), sweep.amplitude, sweep.settle_time, sweep.n_periods, sweep.max_settle_time)
-        groups.setdefault(key, []).append(sweep)
-    return list(groups.values())
-
-
-def _sweep_group(envs: list[dict[str, Any]], policy: Any, omegas: Sequence[float],
-                 **options: Any) -> list[FrequencyResponse | Exception]:
-    """The responses of one policy on the platoons of a sweep group, in the same batches; if that fails (a policy
-    that cannot drive one of them), each platoon alone, so that only the failing ones give their error."""
-    try:
-        return empirical_string_gains(envs, policy, omegas, **options)
-    except Exception:
-        out: list[FrequencyResponse | Exception] = []
-        for env in envs:
-            try:
-                out.append(empirical_string_gain(env, policy, omegas, **options))
-            except Exception as exc:
-                out.append(exc)
-        return out
 
 
 def _in_suite_order(result: Evaluation, position: dict[tuple[str, str], int], lines: dict[tuple[str, str], str],
@@ -772,3 +414,4 @@ def main(argv: Iterable[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+

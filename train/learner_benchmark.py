@@ -21,7 +21,7 @@ with a deadzone, so it gets the pure ``policy_io`` and ``policy_kwargs`` its YAM
 
 Evaluation. Every run, and each behind the safety filter (``safe:RUN``, reported as
 ``<name>+safety_filter``: no training, a few seconds each), with the default baselines
-(:data:`platoon_gym.train.evaluate.DEFAULT_BASELINES`: the analytic ones and both MPCs) and the
+(:data:`platoon_gym.train.policy_specs.DEFAULT_BASELINES`: the analytic ones and both MPCs) and the
 clairvoyant optimum, in one :func:`platoon_gym.train.evaluate.evaluate` run into ``<runs>/report/``
 (replaced each time: the benchmark's own folder), without animations. The table is read back from
 that report's metrics.json (:mod:`platoon_gym.train.learner_benchmark_table`).
@@ -41,6 +41,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from platoon_gym.train import atomic
 from platoon_gym.train import evaluate as ev
+from platoon_gym.train import policy_specs
 from platoon_gym.train import learner_benchmark_table as bt
 from platoon_gym.train.safe_yaml import read_yaml_mapping
 
@@ -257,7 +258,7 @@ def run_benchmark(*, algos: Sequence[str] = ALGOS, seeds: Sequence[int] = DEFAUL
                   progress: bool = False, log: Callable[[str], None] | None = None) -> Path:
     """Train or reuse every run, evaluate them in one report, write ``output`` (module docstring).
     Ctrl-C (KeyboardInterrupt) keeps every finished run and writes no table."""
-    baselines = list(ev.DEFAULT_BASELINES if baselines is None else baselines)
+    baselines = list(policy_specs.DEFAULT_BASELINES if baselines is None else baselines)
     check_options(algos=algos, seeds=seeds, env_id=env_id, suite=suite, baselines=baselines, output=output, runs=runs)
     steps = {**DEFAULT_TIMESTEPS, **dict(budgets or {})}
     started = time.perf_counter()
@@ -284,7 +285,7 @@ def run_benchmark(*, algos: Sequence[str] = ALGOS, seeds: Sequence[int] = DEFAUL
             for algo in algos for seed in seeds]
     trained = [r for r in done if "run_dir" in r]
     specs = [*baselines, *(str(r["run_dir"]) for r in trained)]
-    specs += [ev.SAFE_PREFIX + str(r["run_dir"]) for r in trained] if safety_filter else []
+    specs += [policy_specs.SAFE_PREFIX + str(r["run_dir"]) for r in trained] if safety_filter else []
     report_dir = Path(runs) / REPORT_FOLDER
     log(f"evaluating {len(specs)} policies and the optimum on the {suite} suite into {portable(report_dir)}")
     result = ev.evaluate(specs, suite, output=report_dir, gifs=False, progress=progress, overwrite=True,

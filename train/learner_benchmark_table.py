@@ -29,7 +29,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from platoon_gym.frequency_response import FrequencyResponse
-from platoon_gym.train.evaluate import SAFE_PREFIX, STRING_STABILITY_TOLERANCE
+from platoon_gym.train.batch_metrics import STRING_STABILITY_TOLERANCE
+from platoon_gym.train.policy_specs import SAFE_PREFIX
 from platoon_gym.train.references import OPTIMUM, cost_ratio_rows
 
 #: the analytic baselines a learner is compared with (the MPCs are references, not baselines)

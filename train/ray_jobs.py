@@ -2,7 +2,7 @@
 
 :class:`RayJobs` has the interface of :class:`train.jobs.Jobs` and takes every
 job of a batched evaluation: each policy's batch of each case group
-(:func:`train.evaluate.case_batches`), its sweep groups, its animation and the
+(:func:`train.case_runs.case_batches`), its sweep groups, its animation and the
 report's figures, each a Ray task, placed by Ray on whichever worker CPU of the
 local instance or the cluster is free. So N worker CPUs run N jobs at once and
 this process only hands them out and writes what comes back.
