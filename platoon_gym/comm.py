@@ -44,7 +44,8 @@ Randomness. Lost messages and noise come from a per-episode stream seeded at
 reset from the env's generator (one 64-bit draw, after every other draw of the
 reset, only when the config can lose messages or add noise), so ideal
 communication draws nothing and leaves every trajectory as it was. The stream
-is splitmix64 (:func:`next_uniform`), inlined in the compiled step.
+is splitmix64 (:func:`next_word`, :func:`next_uniform`), its normals from a
+ziggurat (:func:`standard_normal`), all inlined in the compiled step.
 """
 
 from __future__ import annotations
@@ -120,22 +121,69 @@ def link_transitions(rate, burst, model):
 
 
 @inline
-def next_uniform(streams, b):
-    """A float64 in [0, 1) from row b's splitmix64 stream (its state in ``streams[b]``, int64 bits)."""
+def next_word(streams, b):
+    """The next 64-bit word (uint64) of row b's splitmix64 stream (its state in ``streams[b]``, int64 bits)."""
     state = np.uint64(streams[b]) + _GOLDEN
     streams[b] = np.int64(state)
     z = (state ^ (state >> _S30)) * _MIX1
     z = (z ^ (z >> _S27)) * _MIX2
-    z = z ^ (z >> _S31)
-    return np.float64(z >> _S11) * (1.0 / 9007199254740992.0)
+    return z ^ (z >> _S31)
 
 
 @inline
-def _normal_pair(streams, b):
-    """Two independent standard normals (Box-Muller; 1 - u is in (0, 1], so the log is finite)."""
-    radius = math.sqrt(-2.0 * math.log(1.0 - next_uniform(streams, b)))
-    angle = 2.0 * math.pi * next_uniform(streams, b)
-    return radius * math.cos(angle), radius * math.sin(angle)
+def next_uniform(streams, b):
+    """A float64 in [0, 1) from row b's stream: the top 53 bits of its next word."""
+    return np.float64(next_word(streams, b) >> _S11) * (1.0 / 9007199254740992.0)
+
+
+# Standard normals: the ziggurat of Marsaglia and Tsang (2000), 256 layers of equal area V over
+# f(x) = exp(-x^2 / 2), x >= 0. With x_0 = R and f(x_i) = f(x_{i-1}) + V / x_{i-1} (i = 1 .. 254):
+# layer 0 is the rectangle [0, R] x [0, f(R)] plus the tail beyond R (as wide as V / f(R)), layer
+# i = 1 .. 255 the rectangle [0, x_{i-1}] x [f(x_{i-1}), f(x_i)], with x_255 = 0 (f = 1). A word
+# picks a layer (8 bits), a sign (1 bit) and a point x of the layer's width (52 bits); x < x_i is
+# under the curve (99 % of draws). Else a layer i >= 1 draws the point's height and keeps it if it
+# is under f(x) (a new word otherwise), and layer 0 draws from the tail (Marsaglia 1964). Box-Muller
+# (a log, a root, a sine and a cosine per two) made sensor noise cost more than the whole step.
+_ZIGGURAT_R = 3.6541528853610088  # x_0, where the tail starts
+_ZIGGURAT_V = 4.92867323399e-3  # each layer's area
+
+
+def _ziggurat_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(width / 2^52, inner edge x_i, f at the layer's bottom, f at its top) of the 256 layers."""
+    f = lambda x: math.exp(-0.5 * x * x)  # noqa: E731
+    edges = [_ZIGGURAT_R]
+    for _ in range(254):
+        edges.append(math.sqrt(-2.0 * math.log(_ZIGGURAT_V / edges[-1] + f(edges[-1]))))
+    edges.append(0.0)
+    widths = [_ZIGGURAT_V / f(_ZIGGURAT_R)] + edges[:-1]
+    bottoms = [0.0] + [f(x) for x in edges[:-1]]
+    tops = [f(x) for x in edges]
+    return (np.array(widths) / 2.0**52, np.array(edges), np.array(bottoms), np.array(tops))
+
+
+ZIGGURAT_SCALE, ZIGGURAT_INNER, ZIGGURAT_BOTTOM, ZIGGURAT_TOP = _ziggurat_tables()
+_LAYER_MASK, _SIGN_SHIFT, _POSITION_SHIFT = np.uint64(0xFF), np.uint64(8), np.uint64(12)
+
+
+@inline
+def standard_normal(streams, b):
+    """A standard normal from row b's stream (see the comment above)."""
+    while True:
+        word = next_word(streams, b)
+        layer = int(word & _LAYER_MASK)
+        negative = ((word >> _SIGN_SHIFT) & np.uint64(1)) == np.uint64(1)
+        x = np.float64(word >> _POSITION_SHIFT) * ZIGGURAT_SCALE[layer]
+        if x < ZIGGURAT_INNER[layer]:
+            return -x if negative else x
+        if layer == 0:
+            while True:  # 1 - u is in (0, 1]: the logs are finite
+                dx = -math.log(1.0 - next_uniform(streams, b)) / _ZIGGURAT_R
+                dy = -math.log(1.0 - next_uniform(streams, b))
+                if dy + dy > dx * dx:
+                    return -(_ZIGGURAT_R + dx) if negative else _ZIGGURAT_R + dx
+        low = ZIGGURAT_BOTTOM[layer]
+        if low + next_uniform(streams, b) * (ZIGGURAT_TOP[layer] - low) < math.exp(-0.5 * x * x):
+            return -x if negative else x
 
 
 # --- reset, broadcast, delivery -----------------------------------------------------------------
@@ -232,10 +280,8 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
 @inline
 def _draw_noise(memory, platoon, streams, b, i):
     """This instant's sensor errors of follower i of row b."""
-    for q in range(0, len(_NOISE), 2):
-        z0, z1 = _normal_pair(streams, b)
-        memory[_NOISE[q], b, i] = platoon[_NOISE_STD[q], b] * z0
-        memory[_NOISE[q + 1], b, i] = platoon[_NOISE_STD[q + 1], b] * z1
+    for q in range(len(_NOISE)):
+        memory[_NOISE[q], b, i] = platoon[_NOISE_STD[q], b] * standard_normal(streams, b)
 
 
 @inline

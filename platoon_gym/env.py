@@ -154,7 +154,9 @@ class PlatoonEnv(gym.Env):
     * v1: the observation gains the predecessor's tau and u_min and the age of its last V2V
       message (15 columns, 12 in v0); V2V delay, packet loss (Bernoulli, Gilbert-Elliott) and sensor
       noise (off by default: the ideal V2V of v0); an optional ``energy`` reward term;
-      tighter validation (tau, poles, input limits, huge or non-real values).
+      tighter validation (tau, poles, input limits, huge or non-real values). Later within v1, sensor
+      noise is drawn by a ziggurat instead of Box-Muller: a seed's noise differs from before, every
+      trajectory without noise is unchanged.
     * v0: initial release.
     """
 

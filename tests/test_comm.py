@@ -219,6 +219,67 @@ def test_sensor_noise_has_its_std_and_reaches_only_the_observation():
     assert abs(np.corrcoef(gaps[1:, 0], gaps[:-1, 0])[0, 1]) < 0.15  # fresh noise every instant
 
 
+def test_the_ziggurat_layers_each_hold_the_same_area_and_tile_the_curve():
+    """Closed forms: layer 0 is the rectangle [0, R] x [0, f(R)] plus the tail, R f(R) + sqrt(pi/2)
+    erfc(R / sqrt 2); each layer above it is x_{i-1} (f(x_i) - f(x_{i-1})); the top one reaches f = 1.
+    The published R and V carry 12 digits, so the recursion over 254 layers drifts by about 1e-9."""
+    from scipy.special import erfc
+
+    r, v = comm._ZIGGURAT_R, comm._ZIGGURAT_V
+    edges, tops, bottoms = comm.ZIGGURAT_INNER, comm.ZIGGURAT_TOP, comm.ZIGGURAT_BOTTOM
+    assert r * math.exp(-r * r / 2) + math.sqrt(math.pi / 2) * erfc(r / math.sqrt(2)) == pytest.approx(v, rel=1e-11)
+    assert comm.ZIGGURAT_SCALE[0] * 2.0**52 * math.exp(-r * r / 2) == pytest.approx(v, rel=1e-14)
+    areas = edges[:-1] * (tops[1:] - bottoms[1:])  # layers 1 .. 255 span [0, x_{i-1}]
+    np.testing.assert_allclose(areas, v, rtol=2e-9)
+    np.testing.assert_allclose(comm.ZIGGURAT_SCALE[1:] * 2.0**52, edges[:-1], rtol=1e-15)
+    assert edges[-1] == 0.0 and tops[-1] == 1.0 and np.all(np.diff(edges) < 0)
+    np.testing.assert_allclose(bottoms[1:], tops[:-1], rtol=0)  # the layers stack without gaps
+
+
+def test_the_ziggurat_draws_standard_normals():
+    """2 million draws against the normal CDF (Kolmogorov-Smirnov), the first four moments, the density
+    beside the inner edges (the wedges), and the tail beyond R, each within the spread a correct sampler
+    shows: the stream is seeded, so the test is deterministic, and the bounds are 4-5 standard errors
+    wide (a KS p-value above 1e-3). A tail drawn as R + Exp(R) without Marsaglia's rejection differs
+    from the normal tail by a KS distance of 0.037: 13 000 tail draws make that p < 1e-12."""
+    from scipy import stats
+
+    @numba.njit
+    def draw(n, seed):
+        streams, out = np.array([seed], dtype=np.int64), np.empty(n)
+        for k in range(n):
+            out[k] = comm.standard_normal(streams, 0)
+        return out
+
+    @numba.njit
+    def tail_excess(n, seed):
+        streams, out = np.array([seed], dtype=np.int64), []
+        for _ in range(n):
+            x = abs(comm.standard_normal(streams, 0))
+            if x > comm._ZIGGURAT_R:
+                out.append(x - comm._ZIGGURAT_R)
+        return np.array(out)
+
+    n = 2_000_000
+    z = draw(n, 12345)
+    assert stats.kstest(z, "norm").pvalue > 1e-3
+    assert abs(z.mean()) < 4 / math.sqrt(n)
+    assert abs(z.var() - 1) < 4 * math.sqrt(2 / n)
+    assert abs(stats.skew(z)) < 4 * math.sqrt(6 / n) and abs(stats.kurtosis(z)) < 4 * math.sqrt(24 / n)
+    # the tail beyond R (2.6e-4 of the draws) from 50 million draws: how often, and its shape given |z| > R
+    r, big = comm._ZIGGURAT_R, 50_000_000
+    excess = tail_excess(big, 99)
+    tail = 2 * stats.norm.sf(r)
+    assert abs(excess.size / big - tail) < 5 * math.sqrt(tail / big)
+    assert stats.kstest(excess, lambda t: 1 - stats.norm.sf(r + t) / stats.norm.sf(r)).pvalue > 1e-3
+    # the wedges: the density just outside each layer's inner edge, where only the wedge test accepts
+    width = 0.02
+    for x in comm.ZIGGURAT_INNER[[1, 60, 200, 254]]:
+        p = stats.norm.cdf(x + width) - stats.norm.cdf(x)
+        assert abs(np.mean((z > x) & (z < x + width)) - p) < 5 * math.sqrt(p / n), x
+    assert np.array_equal(draw(1000, 7), draw(1000, 7)) and not np.array_equal(draw(1000, 7), draw(1000, 8))
+
+
 def test_lossy_noisy_runs_are_seeded_and_a_batch_equals_single_envs():
     kwargs = dict(HET, v2v_loss_model="gilbert_elliott", v2v_burst_length=4.0, v2v_delay=0.15,
                   sensor_noise={"gap": 0.2, "speed": 0.05}, randomize={"v2v_loss": (0.1, 0.5)})
