@@ -24,9 +24,9 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 
-import numba
 import numpy as np
 
+from platoon_gym._jit import jit
 from platoon_gym.actions import command_to_action
 from platoon_gym.observation import (H, MESSAGE_AGE, N_FEATURES, PREDECESSOR_TAU, PREDECESSOR_U_MIN, TAU, U_MAX,
                                      U_MIN)
@@ -166,7 +166,7 @@ _CHECK_COLUMNS = np.array([c[0] for c in _SIGN_CHECKS], dtype=np.int64)
 _CHECK_KINDS = np.array([c[3] for c in _SIGN_CHECKS], dtype=np.int64)
 
 
-@numba.njit(cache=True)
+@jit
 def _first_violation(obs, columns, kinds):
     """-1 if every entry of ``obs`` (rows, features) is finite and every sign check holds;
     len(columns) if an entry is not finite; else the index of the first check that fails.

@@ -18,7 +18,7 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 #: Every module whose functions the compiled step inlines, and the compiled modules that inline
 #: them too (safety_filter.py predicts with dynamics.py's step).
 COMPILED_MODULES = ("schema.py", "leader.py", "draws.py", "params.py", "actions.py", "dynamics.py", "scenarios.py", "comm.py",
-                    "energy.py", "rewards.py", "kernel.py", "safety_filter.py", "buffers.py", "_jit.py")
+                    "energy.py", "rewards.py", "kernel.py", "safety_filter.py", "_jit.py")
 _SOURCES = tuple(os.path.join(_HERE, name) for name in COMPILED_MODULES)
 
 
