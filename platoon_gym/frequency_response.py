@@ -153,6 +153,18 @@ class FrequencyResponse:
         out["pairs"] = [list(p) for p in self.pairs]
         return out
 
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "FrequencyResponse":
+        """The response back from :meth:`to_dict`'s form, also as read from strict JSON, where NaN
+        was written as null (``np.asarray(..., float)`` reads null as NaN, nested lists included)."""
+        values = {f.name: data[f.name] for f in dataclasses.fields(cls) if f.name in data}
+        for key, value in values.items():
+            if isinstance(value, list) and key not in ("pairs", "collided"):
+                values[key] = np.asarray(value, dtype=float)
+        values["collided"] = np.asarray(values["collided"], dtype=bool)
+        values["pairs"] = tuple(tuple(p) for p in data["pairs"])
+        return cls(**values)
+
 
 def fit_sinusoid(t: np.ndarray, x: np.ndarray, omega: float) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares fit x(t) ~ c_s sin(omega t) + c_c cos(omega t) + c_0 per column.

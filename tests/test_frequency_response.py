@@ -36,7 +36,7 @@ from platoon_gym.baselines.design import (
     static_input_amplifies,
     static_input_string_gain,
 )
-from platoon_gym.frequency_response import empirical_string_gain, fit_sinusoid
+from platoon_gym.frequency_response import FrequencyResponse, empirical_string_gain, fit_sinusoid
 
 DT = 0.01
 OMEGAS = np.array([0.5, 2.0, 5.0])  # rad/s
@@ -121,6 +121,26 @@ def test_env_factory_and_mapping_agree():
                                        settle_time=15.0, n_periods=2)
     np.testing.assert_allclose(by_kwargs.a_ratio, by_factory.a_ratio, rtol=1e-12)
     assert by_kwargs.to_dict()["pairs"] == [[1, 2], [2, 3], [3, 4]]
+
+
+def test_a_response_comes_back_from_its_strict_json_form():
+    """to_dict, written as the report writes it (NaN as null), read back by from_dict: every field
+    equal, NaN where it was NaN (n_periods=1 leaves ``settling`` NaN)."""
+    import json
+
+    from platoon_gym.train.report import json_safe
+
+    policy = make_baseline("static_feedback", dt=0.1)
+    response = empirical_string_gain({"n_trucks": 4}, policy, [0.5, 1.0], settle_time=10.0, n_periods=1)
+    back = FrequencyResponse.from_dict(json.loads(json.dumps(json_safe(response.to_dict()))))
+    assert np.isnan(response.settling).all()
+    for field in dataclasses.fields(FrequencyResponse):
+        mine, theirs = getattr(response, field.name), getattr(back, field.name)
+        if isinstance(mine, np.ndarray):
+            assert theirs.dtype == mine.dtype, field.name
+            np.testing.assert_array_equal(theirs, mine, err_msg=field.name)  # NaN equals NaN here
+        else:
+            assert theirs == mine, field.name
 
 
 @pytest.mark.parametrize(

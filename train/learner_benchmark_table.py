@@ -20,7 +20,6 @@ over their seeds; with one seed the standard deviation is undefined and left out
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from pathlib import Path
@@ -67,19 +66,6 @@ def thesis_lengths(records: Sequence[Mapping[str, Any]]) -> list[int]:
                    if (r.get("scenario"), r.get("ordering"), r.get("limits")) == THESIS_CASE})
 
 
-def response_of(data: Mapping[str, Any]) -> FrequencyResponse:
-    """A :class:`FrequencyResponse` back from its ``to_dict`` form in metrics.json (null = NaN)."""
-    fields = {f.name for f in dataclasses.fields(FrequencyResponse)}
-    values = {k: v for k, v in data.items() if k in fields}
-    for key, value in values.items():
-        if isinstance(value, list) and key not in ("pairs", "collided"):
-            # np.asarray(..., float) reads JSON's null as NaN, nested lists included
-            values[key] = np.asarray(value, dtype=float)
-    values["collided"] = np.asarray(values["collided"], dtype=bool)
-    values["pairs"] = tuple(tuple(p) for p in data["pairs"])
-    return FrequencyResponse(**values)
-
-
 def sweep_verdict(string_gain: Mapping[str, Mapping[str, Any]], name: str) -> dict[str, Any] | None:
     """``{"stable", "worst", "per_sweep": {sweep: (stable, worst gain)}}`` of ``name`` over every sweep it ran
     (stable: on all of them), or None where it ran none. A sweep without any defined gain (e.g. every run
@@ -87,7 +73,7 @@ def sweep_verdict(string_gain: Mapping[str, Mapping[str, Any]], name: str) -> di
     per_sweep = {}
     for sweep, by in string_gain.items():
         if name in by:
-            r = response_of(by[name])
+            r = FrequencyResponse.from_dict(by[name])
             gains = np.concatenate([r.worst("a"), r.worst("u")])
             worst = float(np.nanmax(gains)) if np.any(np.isfinite(gains)) else math.nan
             per_sweep[sweep] = (bool(worst <= 1.0 + STRING_STABILITY_TOLERANCE), worst)
