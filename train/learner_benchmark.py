@@ -332,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--suite", default="default", help="the evaluation suite of train.evaluate (default: "
                         "%(default)s; quick: a smoke run)")
     parser.add_argument("--baselines", nargs="*", default=None, metavar="SPEC",
-                        help="the reference rows (default: train.evaluate's DEFAULT_BASELINES)")
+                        help="the reference rows (default: the evaluation's, platoon_gym.train.policy_specs.DEFAULT_BASELINES)")
     parser.add_argument("--no-safety-filter", action="store_true", help="no <algo>+safety_filter rows")
     return parser
 
