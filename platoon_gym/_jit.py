@@ -11,6 +11,7 @@ run; without numba's locator hook (another numba version) nothing is cached.
 from __future__ import annotations
 
 import os
+from types import FunctionType
 
 import numba
 
@@ -54,5 +55,16 @@ CACHE = os.environ.get("PLATOON_GYM_KERNEL_CACHE", "1") != "0" and _install_cach
 jit = numba.njit(cache=CACHE)
 #: A compiled function that is inlined where compiled code calls it (the per-row parts of the step).
 inline = numba.njit(cache=CACHE, inline="always")
-#: A compiled function whose ``prange`` loops run on numba's threads (NUMBA_NUM_THREADS).
-parallel_jit = numba.njit(cache=CACHE, parallel=True)
+_threaded = numba.njit(cache=CACHE, parallel=True)
+
+
+def parallel_jit(func: FunctionType) -> numba.core.registry.CPUDispatcher:
+    """A compiled function whose ``prange`` loops run on numba's threads (NUMBA_NUM_THREADS).
+
+    numba names a cache entry after the function's qualified name and keys it by the
+    signature, not by ``parallel``: a function compiled both ways (kernel.start_rows)
+    would load whichever compilation was cached first for both. The threaded one is
+    compiled from a copy of the function named apart."""
+    copy = FunctionType(func.__code__, func.__globals__, func.__name__, func.__defaults__, func.__closure__)
+    copy.__qualname__, copy.__doc__, copy.__kwdefaults__ = f"{func.__qualname__}_threaded", func.__doc__, func.__kwdefaults__
+    return _threaded(copy)
