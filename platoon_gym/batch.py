@@ -92,6 +92,7 @@ class PlatoonBatch:
         #: counts the replacements of every block but ``state`` (whose users hold on to them)
         self.layout_version = 0
         self._disturbance: list[Disturbance | None] = [None] * n_platoons  # each row's, as compiled into its tables
+        self._disturbance_id = np.zeros(n_platoons, dtype=np.int64)  # and their id()s, 0 for none
         self._first_switch = np.zeros(n_platoons, dtype=np.int64)
         self.trucks[kernel.ONE_MINUS_E] = dynamics.one_minus_decay(self.trucks[kernel.TAU], self.dt)
         self.params = ParamsView(self)
@@ -145,7 +146,8 @@ class PlatoonBatch:
     # --- reset -------------------------------------------------------------------------------
 
     def set_rows(self, rows: np.ndarray, realised: RealisedRows, v_ref: np.ndarray,
-                 disturbances: Sequence[Disturbance], initial_spacing_error: np.ndarray, loss_model: int = 0,
+                 disturbances: Disturbance | Sequence[Disturbance], initial_spacing_error: np.ndarray,
+                 loss_model: int = 0,
                  noise_std: np.ndarray | None = None, streams: np.ndarray | None = None) -> None:  # fmt: skip
         """Start ``rows`` at equilibrium at V0 (plus the given spacing errors [m], (len(rows), m)),
         with a loss model (index in schema.LOSS_MODELS) and sensor noise stds
@@ -166,10 +168,15 @@ class PlatoonBatch:
         self.has_params[index] = True
         self._set_disturbances(rows, index, disturbances)
 
-    def _set_disturbances(self, rows: np.ndarray, index: np.ndarray | slice, disturbances: Sequence[Disturbance]) -> None:
+    def _set_disturbances(self, rows: np.ndarray, index: np.ndarray | slice,
+                          disturbances: Disturbance | Sequence[Disturbance]) -> None:  # fmt: skip
         """Each row's disturbance table and switching instants (kept when a row gets the
         disturbance it already holds), and its first instant after t = 0."""
-        fresh = [(row, d) for row, d in zip(rows.tolist(), disturbances) if self._disturbance[row] is not d]
+        if isinstance(disturbances, Disturbance):  # one for every row: find the rows without it at once
+            stale = rows[self._disturbance_id[index] != id(disturbances)]
+            fresh = [(row, disturbances) for row in stale.tolist()]
+        else:
+            fresh = [(row, d) for row, d in zip(rows.tolist(), disturbances) if self._disturbance[row] is not d]
         if fresh:
             width = max(d.table[0].shape[1] for _, d in fresh)
             if width > self.w_table.shape[2]:
@@ -192,7 +199,8 @@ class PlatoonBatch:
                 self.switch_times[row, : times.size] = times
                 self.switch_times[row, times.size:] = np.inf
                 self._first_switch[row] = int(np.count_nonzero(times <= eps))  # instants at t = 0 are behind
-                self._disturbance[row] = d
+                self._disturbance[row] = d  # referenced, so that its id stays its own
+                self._disturbance_id[row] = id(d)
         self.counters[kernel.SWITCH_NEXT, index] = self._first_switch[index]
 
     # --- views -------------------------------------------------------------------------------
@@ -218,6 +226,8 @@ class PlatoonBatch:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        # a copy's disturbances live at other addresses
+        self._disturbance_id = np.array([0 if d is None else id(d) for d in self._disturbance], dtype=np.int64)
 
 
 class ParamsView:

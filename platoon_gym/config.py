@@ -83,6 +83,11 @@ class TaskConfig:
         return self.platoon.extremes("v2v_loss")[1] > 0 or any(v > 0 for v in self.sensor_noise.values())
 
     @functools.cached_property
+    def ideal_v2v(self) -> bool:
+        """Whether every link delivers every message at once (no delay, no loss)."""
+        return self.max_delay_steps == 0 and self.platoon.extremes("v2v_loss")[1] == 0
+
+    @functools.cached_property
     def sensor_noise_std(self) -> np.ndarray:
         """The sensor noise stds in schema.NOISY_MEASUREMENTS order. Not to be written:
         it stays writable because numba compiles a read-only array argument anew."""

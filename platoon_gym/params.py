@@ -257,14 +257,17 @@ class RealisedRows:
     gains: np.ndarray  # (n, 3) leader gains (k1, k2, k3)
 
 
-def realise_rows(config: PlatoonConfig, rngs: Sequence[np.random.Generator],
+def realise_rows(config: PlatoonConfig, rngs: Sequence[np.random.Generator] | None,
                  handles: np.ndarray | None = None) -> RealisedRows:  # fmt: skip
     """Draw and order the parameters of ``len(rngs)`` episodes of ``config``, episode
     k from ``rngs[k]`` only: per randomised parameter (schema order) the numbers of
     one ``uniform(low, high, m)``, then for order="random" one ``permutation``.
     ``handles``: the generators' :func:`platoon_gym.draws.generator_handles`, if the
-    caller keeps them (they cost about a microsecond each to read)."""
-    m, n = int(config.n_trucks), len(rngs)
+    caller keeps them (they cost about a microsecond each to read); ``rngs`` may then
+    be None."""
+    if rngs is None and handles is None:
+        raise ValueError("realise_rows needs the generators or their handles")
+    m, n = int(config.n_trucks), (len(rngs) if handles is None else handles.shape[0])
     if not config.draws:  # the same platoon every episode: realised once
         one = config.__dict__.get("_realised")
         if one is None:

@@ -24,7 +24,7 @@ from platoon_gym.leader import LeaderGains, leader_speed_dc_gain, leader_speed_z
 from platoon_gym.observation import N_FEATURES
 from platoon_gym.params import realise_rows
 from platoon_gym.rewards import REWARD_TERMS
-from platoon_gym.scenarios import check_scenario, draws_from_generator, make_scenario
+from platoon_gym.scenarios import Disturbance, check_scenario, draws_from_generator, make_scenario
 from platoon_gym.schema import MEMORY_ROWS, STATE_FIELD_NAMES, TRUCK_PARAMETER_NAMES
 
 #: |u_1| beyond this [m/s^2] means the leader's controller has wound up
@@ -49,9 +49,14 @@ class PlatoonTask:
     """
 
     def __getstate__(self) -> dict:
-        # a copy holds arrays of its own, and generators at other addresses
-        return {**self.__dict__, "_arguments": (-1, ()), "_obs_pool": BufferPool(),
-                "_generator_of_row": [None] * len(self._generator_of_row)}
+        # a copy holds arrays of its own, and generators at other addresses (read in __setstate__)
+        return {**self.__dict__, "_arguments": (-1, ()), "_obs_pool": BufferPool(), "_published_links": None}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        rows = np.flatnonzero(self._has_generator)
+        if rows.size:
+            self._handles[rows] = generator_handles([self._generator_of_row[row] for row in rows.tolist()])
 
     def __init__(self, config: TaskConfig, n_platoons: int, row_configs: Sequence[TaskConfig] | None = None,
                  agent_rewards: bool = False) -> None:  # fmt: skip
@@ -97,36 +102,47 @@ class PlatoonTask:
         self._obs_pool = BufferPool()
         self._generator_of_row: list[np.random.Generator | None] = [None] * n_platoons
         self._handles = np.zeros((n_platoons, 3), dtype=np.int64)  # their platoon_gym.draws handles
+        self._has_generator = np.zeros(n_platoons, dtype=bool)
+        #: no row's links can delay or lose a message (info's V2V arrays are then constants)
+        self._ideal_links = all(c.ideal_v2v for c in {id(c): c for c in configs}.values())
+        self._published_links: tuple[np.ndarray, np.ndarray] | None = None
 
 
     # --- reset ------------------------------------------------------------------------------
 
-    def reset_rows(self, rows: Sequence[int], rngs: Sequence[np.random.Generator],
-                   options: Sequence[Mapping[str, Any] | None], obs_in_place: bool = False) -> None:  # fmt: skip
+    def reset_rows(self, rows: Sequence[int], rngs: Sequence[np.random.Generator] | None = None,
+                   options: Sequence[Mapping[str, Any] | None] | None = None, obs_in_place: bool = False) -> None:  # fmt: skip
         """Draw parameters, scenario and start state of each row from its own generator
         (in this order: parameters, scenario, ego, initial spacing errors, and the seed of
         the row's stream of lost messages and sensor noise where its config has them).
 
+        ``rngs``: one generator per row; None: each row's generator of its last reset
+        (an autoreset). ``options``: one per row (each may be None); None: none at all.
         Every option is validated before anything changes. :attr:`last_obs` becomes a
         new array, unless ``obs_in_place`` (the caller has not handed the current one
         out, e.g. an autoreset right after a step)."""
         rows = np.asarray(rows, dtype=np.intp)
         groups = self._groups(rows, options)  # validates every option first
-        handles = self._generator_handles(rows, rngs)
+        if rngs is None:
+            if not self._has_generator[row_index(rows)].all():
+                raise ValueError("reset_rows without generators needs rows that were reset with one before")
+            handles = self._handles[row_index(rows)]
+        else:
+            handles = self._generator_handles(rows, rngs)  # and each row's generator is now rngs[k]
         m = self.n_trucks
         for cfg, choice, members in groups:
             if len(groups) == 1:  # members is every position, in order
-                group_rows, generators, group_handles = rows, list(rngs), handles
+                group_rows, group_handles = rows, handles
             else:
-                group_rows, generators, group_handles = rows[members], [rngs[k] for k in members.tolist()], handles[members]
-            realised = realise_rows(cfg.platoon, generators, group_handles)
+                group_rows, group_handles = rows[members], handles[members]
+            realised = realise_rows(cfg.platoon, None, group_handles)
             if not self._warned_leader_zero and realised.gains[0, 2] > 1.0:  # k3 > 1: see the warning
                 self._warn_if_leader_non_minimum_phase(realised.gains[0], realised.values[kernel.TAU, 0, 0],
                                                        realised.values[kernel.H, 0, 0])  # fmt: skip
-            disturbances = self._scenarios(choice, generators)
+            disturbances = self._scenarios(choice, group_rows)
             errors = np.zeros((members.size, m))
             if cfg.control == "ego" or cfg.initial_spacing_error_std > 0:
-                for k, (row, rng) in enumerate(zip(group_rows.tolist(), generators)):
+                for k, (row, rng) in enumerate(zip(group_rows.tolist(), self._generators_of(group_rows))):
                     if cfg.control == "ego":
                         self.controlled[row, 0] = int(rng.integers(1, m)) if cfg.ego == "random" else int(cfg.ego)
                     if cfg.initial_spacing_error_std > 0:
@@ -134,7 +150,7 @@ class PlatoonTask:
             streams = None
             if cfg.draws_while_stepping:
                 streams = np.array([rng.integers(_INT64.min, _INT64.max, dtype=np.int64, endpoint=True)
-                                    for rng in generators], dtype=np.int64)  # fmt: skip
+                                    for rng in self._generators_of(group_rows)], dtype=np.int64)  # fmt: skip
             self.batch.set_rows(group_rows, realised, np.full(members.size, cfg.platoon.v_ref), disturbances,
                                 errors, cfg.loss_model_index, cfg.sensor_noise_std, streams)  # fmt: skip
         index = row_index(rows)
@@ -156,6 +172,7 @@ class PlatoonTask:
             if self._generator_of_row[row] is not rng:
                 self._generator_of_row[row] = rng
                 self._handles[row] = generator_handles([rng])[0]
+        self._has_generator[row_index(rows)] = True
         return self._handles[row_index(rows)]
 
     def _groups(self, rows: np.ndarray, options: Sequence[Mapping[str, Any] | None]) -> list[tuple]:
@@ -163,9 +180,11 @@ class PlatoonTask:
         share a config and a scenario; a choice is (name, parameters, cache key), the key
         naming a scenario that draws nothing so that it is compiled once. Every option
         is validated here, before anything changes."""
-        if self._single_config and all(option is None for option in options):  # the common case: one group
+        if self._single_config and (options is None or all(option is None for option in options)):  # one group
             cfg = self.config
             return [(cfg, (cfg.scenario, cfg.scenario_params, ("config", id(cfg))), np.arange(rows.size))]
+        if options is None:
+            options = [None] * rows.size
         groups: dict[tuple[int, int], tuple] = {}
         checked: dict[int, tuple] = {}
         for k, (row, option) in enumerate(zip(rows.tolist(), options)):
@@ -187,19 +206,24 @@ class PlatoonTask:
             groups[key][2].append(k)
         return [(cfg, choice, np.asarray(members)) for cfg, choice, members in groups.values()]
 
-    def _scenarios(self, choice: tuple, rngs: Sequence[np.random.Generator]) -> list:
-        """The disturbance of each of ``rngs``' episodes: drawn from each, or one compiled
-        once for a scenario that draws nothing."""
+    def _generators_of(self, rows: np.ndarray) -> list[np.random.Generator]:
+        """The generators of ``rows`` (listed only where Python draws from them)."""
+        of_row = self._generator_of_row
+        return [of_row[row] for row in rows.tolist()]
+
+    def _scenarios(self, choice: tuple, rows: np.ndarray) -> Disturbance | list[Disturbance]:
+        """The disturbance of each of ``rows``' episodes: drawn from each row's generator,
+        or one for all, compiled once for a scenario that draws nothing."""
         name, parameters, key = choice
         cached = self._scenario_cache.get(key)  # only scenarios that draw nothing are kept
         if cached is not None:
-            return [cached] * len(rngs)
+            return cached
         if draws_from_generator(name):
-            return [make_scenario(name, dict(parameters), rng) for rng in rngs]
+            return [make_scenario(name, dict(parameters), rng) for rng in self._generators_of(rows)]
         if len(self._scenario_cache) >= _SCENARIO_CACHE_SIZE:
             self._scenario_cache.clear()
-        self._scenario_cache[key] = compiled = make_scenario(name, dict(parameters), rngs[0])
-        return [compiled] * len(rngs)
+        self._scenario_cache[key] = compiled = make_scenario(name, dict(parameters), self._generator_of_row[rows[0]])
+        return compiled
 
     def _warn_if_leader_non_minimum_phase(self, gains: np.ndarray, tau: float, h: float) -> None:
         gains, tau, h = LeaderGains(*gains.tolist()), float(tau), float(h)
@@ -286,7 +310,7 @@ class PlatoonTask:
             trucks = trucks[:parameters]
         else:
             state, trucks = b.state[:, rows].copy(), b.trucks[:parameters, rows].copy()
-        links = _links(b.memory, rows, b.dt)
+        links = self._links(rows, publish)
         return self._assemble(b.time[rows], state, trucks, b.platoon[kernel.DISTURBANCE, rows].copy(),
                               self.flags[:, rows].copy(), self.scores[:, rows].copy(), self.controlled[rows, 0] + 1,
                               links)  # fmt: skip
@@ -295,11 +319,26 @@ class PlatoonTask:
         """``info`` of one platoon: per-truck arrays (new every call, as Gymnasium asks:
         its checker refuses two calls' arrays that share memory) and Python scalars."""
         b = self.batch
-        links = _links(b.memory, row, b.dt)
+        links = self._links(row)
         return self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, b.state[:, row].copy(),
                               b.trucks[: len(TRUCK_PARAMETER_NAMES), row].copy(),
                               float(b.platoon[kernel.DISTURBANCE, row]), self.flags[:, row].tolist(),
                               self.scores[:, row].tolist(), int(self.controlled[row, 0]) + 1, links)  # fmt: skip
+
+    def _links(self, rows: np.ndarray | slice | int, publish: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(delivered, age [s]) per truck of ``rows``; the leader, which receives nothing,
+        counts as delivered with age 0 (comm.start_row keeps it so). Where no link can delay
+        or lose a message, they are all delivered at age 0: published, the same read-only
+        arrays every step."""
+        b = self.batch
+        if not self._ideal_links:
+            return b.memory[_DELIVERED, rows] > 0, b.memory[_HELD_AGE, rows] * b.dt
+        shape = b.memory[_DELIVERED, rows].shape
+        if not publish:
+            return np.ones(shape, dtype=bool), np.zeros(shape)
+        if self._published_links is None or self._published_links[0].shape != shape:
+            self._published_links = tuple(_read_only(np.full(shape, value)) for value in (True, 0.0))
+        return self._published_links
 
     def _assemble(self, time, state, trucks, disturbance, flags, scores, ego, links) -> dict[str, Any]:
         """The info dict: the one place that names its keys (one platoon or a batch of them)."""
@@ -318,10 +357,6 @@ class PlatoonTask:
         return info
 
 
-def _links(memory: np.ndarray, rows: np.ndarray | slice | int, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(delivered, age [s]) per truck of the batch's ``rows`` of ``memory``; the leader,
-    which receives nothing, counts as delivered with age 0 (comm.start_row keeps it so)."""
-    return memory[_DELIVERED, rows] > 0, memory[_HELD_AGE, rows] * dt
 
 
 def _read_only(view: np.ndarray) -> np.ndarray:

@@ -146,6 +146,7 @@ class PlatoonVectorEnv(VectorEnv):
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._needs_reset = True
         self._renderer = None
+        self._all_present: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -199,15 +200,21 @@ class PlatoonVectorEnv(VectorEnv):
         reward, terminated, truncated = self.task.step(actions)  # new arrays
         if resets:  # NEXT_STEP: sub-envs that ended last step start over now
             rows = np.flatnonzero(self._autoreset)
-            generators = self._generators
-            self.task.reset_rows(rows, [generators[i] for i in rows.tolist()], [None] * rows.size, obs_in_place=True)
+            self.task.reset_rows(rows, obs_in_place=True)  # each from its generator, which the task keeps
             reward[rows], terminated[rows], truncated[rows] = 0.0, False, False
         self._autoreset = terminated | truncated
         return self.task.last_obs, reward, terminated, truncated, self._infos()
 
     def _infos(self, mask: np.ndarray | None = None) -> dict[str, Any]:
         """The single env's info, batched in gymnasium's vector convention."""
-        return _with_masks(self.task.info_arrays(publish=True), mask, self.num_envs)
+        if mask is None:  # every sub-env has the keys: one read-only mask for them all, every step
+            if self._all_present is None or self._all_present.flags.writeable:  # (a copy's is writable)
+                self._all_present = np.ones(self.num_envs, dtype=bool)
+                self._all_present.flags.writeable = False
+            mask = self._all_present
+        else:
+            mask.flags.writeable = False
+        return _with_masks(self.task.info_arrays(publish=True), mask)
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode is None:
@@ -244,18 +251,16 @@ def _lean_batch_space(space: gym.spaces.Box, n: int) -> gym.spaces.Box:
     return batched
 
 
-def _with_masks(values: dict[str, Any], mask: np.ndarray | None, n: int) -> dict[str, Any]:
-    """Add the "_key" masks; where ``mask`` is False the values are zeros, as
-    gymnasium's SyncVectorEnv leaves the sub-envs that gave no info."""
-    present = np.ones(n, dtype=bool) if mask is None else mask
-    present.flags.writeable = False
+def _with_masks(values: dict[str, Any], present: np.ndarray) -> dict[str, Any]:
+    """Add the "_key" masks, ``present`` (read-only, (n,) bool); where it is False the values
+    are zeros, as gymnasium's SyncVectorEnv leaves the sub-envs that gave no info."""
+    partial = not present.all()
     out: dict[str, Any] = {}
     for key, value in values.items():
         if isinstance(value, dict):
-            out[key] = _with_masks(value, mask, n)
-        else:
-            if mask is not None:
-                value = np.where(mask.reshape((n,) + (1,) * (value.ndim - 1)), value, np.zeros_like(value))
-            out[key] = value
+            value = _with_masks(value, present)
+        elif partial:
+            value = np.where(present.reshape(present.shape + (1,) * (value.ndim - 1)), value, np.zeros_like(value))
+        out[key] = value
         out["_" + key] = present
     return out

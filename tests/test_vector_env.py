@@ -3,8 +3,10 @@ single envs step by step."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
+import pickle
 
 import gymnasium as gym
 import numpy as np
@@ -143,6 +145,29 @@ def test_vector_env_contract():
     with pytest.raises(TypeError, match="tau_max"):
         PlatoonVectorEnv(2, tau_max=1.0)
     envs.close()
+
+
+@pytest.mark.parametrize("make_copy", [lambda envs: pickle.loads(pickle.dumps(envs)), copy.deepcopy], ids=["pickle", "deepcopy"])
+def test_a_copy_continues_through_autoresets_as_the_original(make_copy):
+    """A copy's sub-envs draw their new episodes from generators of their own: the task
+    keeps each row's generator, and the addresses its compiled draws read are the copy's."""
+    envs = PlatoonVectorEnv(6, **ENV_IDS["PlatoonGym/Heterogeneous-v1"], duration=0.8, v2v_loss=0.2)
+    envs.reset(seed=3)
+    for _ in range(5):
+        envs.step(np.zeros(envs.action_space.shape))
+    clone = make_copy(envs)
+    rng = np.random.default_rng(0)
+    for t in range(40):  # 8-step episodes: every sub-env resets several times
+        action = 0.5 * rng.uniform(-1, 1, envs.action_space.shape)
+        for x, y, what in zip(envs.step(action), clone.step(action), ("obs", "reward", "terminated", "truncated", "info")):
+            assert_same(x, y, f"step {t} {what}")
+    assert all(a is not b for a, b in zip(envs.np_random, clone.np_random))
+
+
+def test_an_autoreset_needs_the_rows_generators():
+    task = PlatoonVectorEnv(2).task
+    with pytest.raises(ValueError, match="reset with one before"):
+        task.reset_rows([0, 1])
 
 
 def test_partial_reset_and_per_env_options_equal_single_envs():
