@@ -251,16 +251,19 @@ def _lean_batch_space(space: gym.spaces.Box, n: int) -> gym.spaces.Box:
     return batched
 
 
-def _with_masks(values: dict[str, Any], present: np.ndarray) -> dict[str, Any]:
+def _with_masks(values: dict[str, Any], present: np.ndarray, rows: np.ndarray | None = None) -> dict[str, Any]:
     """Add the "_key" masks, ``present`` (read-only, (n,) bool); where it is False the values
     are zeros, as gymnasium's SyncVectorEnv leaves the sub-envs that gave no info."""
-    partial = not present.all()
+    if rows is None and not present.all():
+        rows = np.flatnonzero(present)
     out: dict[str, Any] = {}
     for key, value in values.items():
         if isinstance(value, dict):
-            value = _with_masks(value, present)
-        elif partial:
-            value = np.where(present.reshape(present.shape + (1,) * (value.ndim - 1)), value, np.zeros_like(value))
+            value = _with_masks(value, present, rows)
+        elif rows is not None:  # zeros (calloc'd pages), then the rows that have the key
+            partial = np.zeros(value.shape, dtype=value.dtype)
+            partial[rows] = value[rows]
+            value = partial
         out[key] = value
         out["_" + key] = present
     return out
