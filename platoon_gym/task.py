@@ -333,7 +333,7 @@ class PlatoonTask:
         b = self.batch
         if not self._ideal_links:
             return b.memory[_DELIVERED, rows] > 0, b.memory[_HELD_AGE, rows] * b.dt
-        shape = b.memory[_DELIVERED, rows].shape
+        shape = (self.n_trucks,) if isinstance(rows, int) else b.memory[_DELIVERED, rows].shape
         if not publish:
             return np.ones(shape, dtype=bool), np.zeros(shape)
         if self._published_links is None or self._published_links[0].shape != shape:
