@@ -4,8 +4,10 @@ numba caches compiled functions on disk (``__pycache__``), but it stamps a
 cache entry with the defining file only: a kernel that inlines functions of
 other modules would keep stale code after those change. The locators installed
 here stamp every entry with all of :data:`COMPILED_MODULES`, so a change to any
-of them recompiles. Set ``PLATOON_GYM_KERNEL_CACHE=0`` to compile afresh every
-run; without numba's locator hook (another numba version) nothing is cached.
+of them recompiles. Like numba's own, they cache in ``NUMBA_CACHE_DIR`` where it is
+set (an install that is read-only), else beside the source, else in the user's
+cache. Set ``PLATOON_GYM_KERNEL_CACHE=0`` to compile afresh every run; without
+numba's locator hook (another numba version) nothing is cached.
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ def _install_cache_locators() -> bool:
             return tuple((path, os.stat(path).st_mtime, os.stat(path).st_size) for path in _SOURCES)
 
         locators = []
-        for name in ("InTreeCacheLocator", "UserWideCacheLocator"):
+        # numba's order: NUMBA_CACHE_DIR where it is set, else beside the source, else the user's cache
+        for name in ("UserProvidedCacheLocator", "InTreeCacheLocator", "UserWideCacheLocator"):
             base = getattr(caching, name)
 
             class Locator(base):  # type: ignore[misc, valid-type]

@@ -256,3 +256,25 @@ def test_matrix_exponential_matches_scipy_at_every_degree(scale):
         a *= scale / np.abs(a).sum(axis=0).max()  # 1-norm = scale
         want = scipy.linalg.expm(a)
         np.testing.assert_allclose(dynamics.expm(a), want, rtol=1e-12, atol=1e-13 * np.abs(want).max())
+
+
+_CACHE_PATH = """
+from numba.core import caching
+from platoon_gym import kernel
+print(caching.CompileResultCacheImpl(kernel.step.py_func).locator.get_cache_path())
+"""
+
+
+def test_compiled_code_is_cached_where_numba_cache_dir_says(tmp_path):
+    """The locators that stamp an entry with every compiled module keep numba's order:
+    NUMBA_CACHE_DIR first (a read-only install sets it), then beside the source."""
+    import os
+
+    where = {}
+    for name, extra in (("set", {"NUMBA_CACHE_DIR": str(tmp_path)}), ("unset", {})):
+        env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"} | extra
+        done = subprocess.run([sys.executable, "-c", _CACHE_PATH], capture_output=True, text=True, env=env)
+        assert done.returncode == 0, done.stderr[-2000:]
+        where[name] = done.stdout.strip()
+    assert where["set"].startswith(str(tmp_path))
+    assert where["unset"] == os.path.join(os.path.dirname(kernel.__file__), "__pycache__")
