@@ -147,9 +147,10 @@ class PlatoonBatch:
 
     def set_rows(self, rows: np.ndarray, realised: RealisedRows, v_ref: np.ndarray,
                  disturbances: Disturbance | Sequence[Disturbance], initial_spacing_error: np.ndarray,
-                 loss_model: int = 0,
-                 noise_std: np.ndarray | None = None, streams: np.ndarray | None = None) -> None:  # fmt: skip
+                 loss_model: int = 0, noise_std: np.ndarray | None = None,
+                 streams: np.ndarray | None = None) -> None:  # fmt: skip
         """Start ``rows`` at equilibrium at V0 (plus the given spacing errors [m], (len(rows), m)),
+        each with its disturbance (or one for all),
         with a loss model (index in schema.LOSS_MODELS) and sensor noise stds
         (schema.NOISY_MEASUREMENTS) for all of them, and each row's random stream
         (int64 seeds; None: the rows draw nothing while stepping)."""

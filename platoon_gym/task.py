@@ -175,7 +175,7 @@ class PlatoonTask:
         self._has_generator[row_index(rows)] = True
         return self._handles[row_index(rows)]
 
-    def _groups(self, rows: np.ndarray, options: Sequence[Mapping[str, Any] | None]) -> list[tuple]:
+    def _groups(self, rows: np.ndarray, options: Sequence[Mapping[str, Any] | None] | None) -> list[tuple]:
         """(TaskConfig, scenario choice, positions in ``rows``) of each group of rows that
         share a config and a scenario; a choice is (name, parameters, cache key), the key
         naming a scenario that draws nothing so that it is compiled once. Every option
