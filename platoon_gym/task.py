@@ -333,7 +333,7 @@ class PlatoonTask:
         b = self.batch
         if not self._ideal_links:
             return b.memory[_DELIVERED, rows] > 0, b.memory[_HELD_AGE, rows] * b.dt
-        shape = (self.n_trucks,) if isinstance(rows, int) else b.memory[_DELIVERED, rows].shape
+        shape = b.counters[kernel.STEP_COUNT, rows].shape + (self.n_trucks,)  # () for one row, int
         if not publish:
             return np.ones(shape, dtype=bool), np.zeros(shape)
         if self._published_links is None or self._published_links[0].shape != shape:
