@@ -187,8 +187,7 @@ _THETA = (1.495585217958292e-2, 2.539398330063230e-1, 9.504178996162932e-1, 2.09
 
 
 @inline
-def _matmul_into(a, b, out):
-    n = a.shape[0]
+def _matmul_into(a, b, out, n):
     for i in range(n):
         for j in range(n):
             out[i, j] = 0.0
@@ -200,9 +199,8 @@ def _matmul_into(a, b, out):
 
 
 @inline
-def _solve_into(a, x):
-    """x <- a^-1 x (a is overwritten), Gaussian elimination with partial pivoting."""
-    n = a.shape[0]
+def _solve_into(a, x, n):
+    """x <- a^-1 x (a is overwritten, both n x n), Gaussian elimination with partial pivoting."""
     for c in range(n):
         pivot = c
         for r in range(c + 1, n):
@@ -232,7 +230,13 @@ def _solve_into(a, x):
 @jit
 def expm(a):
     """exp(a) of a small square matrix (see the comment above)."""
-    n = a.shape[0]
+    if a.shape[0] == 6:  # the leader's generator: its size known to the compiler, whose loops then unroll
+        return _expm_of_size(a, 6)  # (0.73 against 1.1 us, the same bits)
+    return _expm_of_size(a, a.shape[0])
+
+
+@inline
+def _expm_of_size(a, n):
     norm = 0.0
     for j in range(n):
         column = 0.0
@@ -252,13 +256,13 @@ def expm(a):
     for i in range(n):
         for j in range(n):
             x[i, j] = a[i, j] * scale
-    _matmul_into(x, x, p2)
+    _matmul_into(x, x, p2, n)
     if degree >= 1:
-        _matmul_into(p2, p2, p4)
+        _matmul_into(p2, p2, p4, n)
     if degree >= 2:
-        _matmul_into(p4, p2, p6)
+        _matmul_into(p4, p2, p6, n)
     if degree == 3:
-        _matmul_into(p6, p2, p8)
+        _matmul_into(p6, p2, p8, n)
     odd = np.zeros((n, n))  # sum of b_{2k+1} a^{2k}, then a times it
     even = np.zeros((n, n))  # sum of b_{2k} a^{2k}
     for i in range(n):
@@ -282,22 +286,22 @@ def expm(a):
                 even[i, j] += b[6] * p6[i, j] + b[4] * p4[i, j] + b[2] * p2[i, j]
                 odd[i, j] += b[7] * p6[i, j] + b[5] * p4[i, j] + b[3] * p2[i, j]
     if degree == 4:
-        _matmul_into(p6, product, p8)
+        _matmul_into(p6, product, p8, n)
         for i in range(n):
             for j in range(n):
                 odd[i, j] += p8[i, j]
                 product[i, j] = b[12] * p6[i, j] + b[10] * p4[i, j] + b[8] * p2[i, j]
-        _matmul_into(p6, product, p8)
+        _matmul_into(p6, product, p8, n)
         for i in range(n):
             for j in range(n):
                 even[i, j] += p8[i, j]
-    _matmul_into(x, odd, product)  # u
+    _matmul_into(x, odd, product, n)  # u
     for i in range(n):
         for j in range(n):
             x[i, j] = even[i, j] - product[i, j]  # v - u, solved against v + u
             even[i, j] += product[i, j]
-    _solve_into(x, even)
+    _solve_into(x, even, n)
     for _ in range(squarings):
-        _matmul_into(even, even, product)
+        _matmul_into(even, even, product, n)
         even[:, :] = product
     return even
