@@ -428,7 +428,7 @@ def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state
 
 
 #: On one thread, and on numba's threads: each new leader costs two 6x6 matrix exponentials
-#: (~1.3 us), and a row reset right after a step, whose blocks are out of cache, ~3 us in all.
+#: (under 2 us for both), and a row reset right after a step, whose blocks are out of cache, ~3 us in all.
 #: Two threads matched one at 8 such rows and took 0.57 of its time at 64.
 start_rows = jit(_start_rows)
 start_rows_parallel = parallel_jit(_start_rows)
