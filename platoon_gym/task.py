@@ -56,7 +56,7 @@ class PlatoonTask:
         self.__dict__.update(state)
         rows = np.flatnonzero(self._has_generator)
         if rows.size:
-            self._handles[rows] = generator_handles([self._generator_of_row[row] for row in rows.tolist()])
+            self._handles[rows] = generator_handles(self._generators_of(rows))
 
     def __init__(self, config: TaskConfig, n_platoons: int, row_configs: Sequence[TaskConfig] | None = None,
                  agent_rewards: bool = False) -> None:  # fmt: skip
@@ -122,13 +122,14 @@ class PlatoonTask:
         new array, unless ``obs_in_place`` (the caller has not handed the current one
         out, e.g. an autoreset right after a step)."""
         rows = np.asarray(rows, dtype=np.intp)
+        index = row_index(rows)
         groups = self._groups(rows, options)  # validates every option first
         if rngs is None:
-            if not self._has_generator[row_index(rows)].all():
+            if not self._has_generator[index].all():
                 raise ValueError("reset_rows without generators needs rows that were reset with one before")
-            handles = self._handles[row_index(rows)]
         else:
-            handles = self._generator_handles(rows, rngs)  # and each row's generator is now rngs[k]
+            self._keep_generators(rows, index, rngs)
+        handles = self._handles[index]
         m = self.n_trucks
         for cfg, choice, members in groups:
             if len(groups) == 1:  # members is every position, in order
@@ -153,7 +154,6 @@ class PlatoonTask:
                                     for rng in self._generators_of(group_rows)], dtype=np.int64)  # fmt: skip
             self.batch.set_rows(group_rows, realised, np.full(members.size, cfg.platoon.v_ref), disturbances,
                                 errors, cfg.loss_model_index, cfg.sensor_noise_std, streams)  # fmt: skip
-        index = row_index(rows)
         if self.follower_state is not None:
             self.follower_state[index] = 0.0
         self.flags[:, index] = False
@@ -166,14 +166,14 @@ class PlatoonTask:
                             self.follower_obs, self.follower_policy is not None, b.dt)  # fmt: skip
         self.last_obs = obs
 
-    def _generator_handles(self, rows: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
-        """platoon_gym.draws handles of the rows' generators, read again only for a new generator."""
+    def _keep_generators(self, rows: np.ndarray, index: np.ndarray | slice, rngs: Sequence[np.random.Generator]) -> None:
+        """Each row's generator is now rngs[k]; its platoon_gym.draws handles are read again only
+        for a new generator."""
         for row, rng in zip(rows.tolist(), rngs):
             if self._generator_of_row[row] is not rng:
                 self._generator_of_row[row] = rng
                 self._handles[row] = generator_handles([rng])[0]
-        self._has_generator[row_index(rows)] = True
-        return self._handles[row_index(rows)]
+        self._has_generator[index] = True
 
     def _groups(self, rows: np.ndarray, options: Sequence[Mapping[str, Any] | None] | None) -> list[tuple]:
         """(TaskConfig, scenario choice, positions in ``rows``) of each group of rows that
