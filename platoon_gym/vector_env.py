@@ -187,8 +187,7 @@ class PlatoonVectorEnv(VectorEnv):
         self.task.reset_rows(rows.tolist(), [self._generators[i] for i in rows], [per_row[i] for i in rows])
         self._autoreset[rows] = False
         self._needs_reset = False
-        mask = None if rows.size == n else np.isin(np.arange(n), rows)
-        return self.task.last_obs, self._infos(mask)
+        return self.task.last_obs, self._infos(None if rows.size == n else rows)
 
     def step(self, actions):
         if self._needs_reset:
@@ -205,16 +204,19 @@ class PlatoonVectorEnv(VectorEnv):
         self._autoreset = terminated | truncated
         return self.task.last_obs, reward, terminated, truncated, self._infos()
 
-    def _infos(self, mask: np.ndarray | None = None) -> dict[str, Any]:
-        """The single env's info, batched in gymnasium's vector convention."""
-        if mask is None:  # every sub-env has the keys: one read-only mask for them all, every step
+    def _infos(self, rows: np.ndarray | None = None) -> dict[str, Any]:
+        """The single env's info, batched in gymnasium's vector convention: of the sub-envs
+        ``rows`` (a partial reset), or of all."""
+        if rows is None:  # every sub-env has the keys: one read-only mask for them all, every step
             if self._all_present is None or self._all_present.flags.writeable:  # (a copy's is writable)
                 self._all_present = np.ones(self.num_envs, dtype=bool)
                 self._all_present.flags.writeable = False
-            mask = self._all_present
+            present = self._all_present
         else:
-            mask.flags.writeable = False
-        return _with_masks(self.task.info_arrays(publish=True), mask)
+            present = np.zeros(self.num_envs, dtype=bool)
+            present[rows] = True
+            present.flags.writeable = False
+        return _with_masks(self.task.info_arrays(publish=True), present, rows)
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode is None:
@@ -251,11 +253,10 @@ def _lean_batch_space(space: gym.spaces.Box, n: int) -> gym.spaces.Box:
     return batched
 
 
-def _with_masks(values: dict[str, Any], present: np.ndarray, rows: np.ndarray | None = None) -> dict[str, Any]:
-    """Add the "_key" masks, ``present`` (read-only, (n,) bool); where it is False the values
-    are zeros, as gymnasium's SyncVectorEnv leaves the sub-envs that gave no info."""
-    if rows is None and not present.all():
-        rows = np.flatnonzero(present)
+def _with_masks(values: dict[str, Any], present: np.ndarray, rows: np.ndarray | None) -> dict[str, Any]:
+    """Add the "_key" masks, ``present`` (read-only, (n,) bool, True at ``rows``; None: all);
+    where it is False the values are zeros, as gymnasium's SyncVectorEnv leaves the sub-envs
+    that gave no info."""
     out: dict[str, Any] = {}
     for key, value in values.items():
         if isinstance(value, dict):
