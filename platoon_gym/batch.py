@@ -5,15 +5,16 @@ Storage, batch first, in blocks whose rows the schema names:
 
 * ``state`` (STATE_FIELDS, batch, trucks): position, gap, spacing error,
   speed, acceleration, commanded and applied input;
-* ``memory`` (MEMORY_ROWS, batch, trucks): the acceleration at the start of
-  the last step, the V2V message each follower holds, its link's state and
-  this instant's sensor noise (:mod:`platoon_gym.comm`);
+* ``memory`` (the leading MEMORY_ROWS the batch needs, batch, trucks): the
+  acceleration at the start of the last step and 1 - exp(-dt/tau); with noisy
+  sensors, this instant's sensor noise; with links that delay or lose, each
+  link's delay in steps and transition probabilities, the V2V message each
+  follower holds and its link's state (:mod:`platoon_gym.comm`,
+  :func:`platoon_gym.schema.memory_rows`);
 * ``messages`` (depth, SENT, batch, trucks): the messages each truck sent over
-  the last ``depth`` steps, a ring buffer as deep as the longest V2V delay needs;
-* ``trucks`` (TRUCK_PARAMETERS + comm.DERIVED_TRUCK_ROWS, batch, trucks): the
-  realised parameters, then what follows from them (1 - exp(-dt/tau), from
-  which the ZOH coefficients follow, and each link's delay in steps and
-  transition probabilities);
+  the last ``depth`` steps, a ring buffer as deep as the longest V2V delay needs
+  (none where no link delays or loses);
+* ``trucks`` (TRUCK_PARAMETERS, batch, trucks): the realised parameters;
 * ``platoon`` (PLATOON_FIELDS, batch): the leader's controller output, its
   reference speed, the last disturbance, the leader's gains, the loss model
   and the sensor noise;
@@ -46,8 +47,8 @@ from platoon_gym.buffers import BufferPool, RowTrackedCopies
 from platoon_gym.leader import LeaderGains
 from platoon_gym.params import PlatoonParams, RealisedRows
 from platoon_gym.scenarios import TABLE_ROWS, Disturbance
-from platoon_gym.schema import (MEMORY_ROWS, NOISY_MEASUREMENTS, PLATOON_FIELDS, SENT, STATE_FIELD_NAMES,
-                                 TRUCK_PARAMETER_NAMES)
+from platoon_gym.schema import (NOISY_MEASUREMENTS, PLATOON_FIELDS, SENT, STATE_FIELD_NAMES, TRUCK_PARAMETER_NAMES,
+                                 memory_rows)
 
 
 _NO_NOISE = np.zeros(len(NOISY_MEASUREMENTS))  # writable: numba compiles read-only arguments anew
@@ -67,15 +68,18 @@ class PlatoonBatch:
     """State and parameters of ``n_platoons`` platoons of ``n_trucks`` trucks."""
 
     def __init__(self, n_platoons: int, n_trucks: int, dt: float, leader_saturation: str = "total",
-                 message_depth: int = 1) -> None:
+                 message_depth: int = 1, noisy: bool = True, links: bool = True) -> None:
+        """``noisy``, ``links``: whether a row may have noisy sensors, or links that delay or
+        lose messages (``message_depth`` messages deep); without them the batch holds none of
+        their memory rows, and a reset of a row that needs them raises ValueError."""
         shape = (n_platoons, n_trucks)
         self.n_platoons, self.n_trucks, self.dt = n_platoons, n_trucks, float(dt)
         self.leader_saturation = leader_saturation
         self.mode = dynamics.LEADER_SATURATION_CODES[leader_saturation]
         self.state = np.zeros((len(STATE_FIELD_NAMES), *shape))
-        self.memory = np.zeros((len(MEMORY_ROWS), *shape))
-        self.messages = np.zeros((int(message_depth), len(SENT), *shape))
-        self.trucks = np.ones((kernel.N_TRUCK_ROWS, *shape))
+        self.memory = np.zeros((memory_rows(noisy, links), *shape))
+        self.messages = np.zeros((int(message_depth) if links else 0, len(SENT), *shape))
+        self.trucks = np.ones((len(TRUCK_PARAMETER_NAMES), *shape))
         self.platoon = np.zeros((len(PLATOON_FIELDS), n_platoons))
         self.counters = np.zeros((len(kernel.COUNTERS), n_platoons), dtype=np.int64)
         self.counters[kernel.ACTIVE] = 1
@@ -94,7 +98,7 @@ class PlatoonBatch:
         self._disturbance: list[Disturbance | None] = [None] * n_platoons  # each row's, as compiled into its tables
         self._disturbance_id = np.zeros(n_platoons, dtype=np.int64)  # and their id()s, 0 for none
         self._first_switch = np.zeros(n_platoons, dtype=np.int64)
-        self.trucks[kernel.ONE_MINUS_E] = dynamics.one_minus_decay(self.trucks[kernel.TAU], self.dt)
+        self.memory[kernel.ONE_MINUS_E] = dynamics.one_minus_decay(self.trucks[kernel.TAU], self.dt)
         self.params = ParamsView(self)
 
     # --- held arrays ---------------------------------------------------------------------------

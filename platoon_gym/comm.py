@@ -69,11 +69,11 @@ _SENT_ACC, _SENT_COMMAND = (schema.SENT.index(name) for name in ("acceleration",
 _HELD_ACC, _HELD_COMMAND, _HELD_AGE, _LINK_BAD, _DELIVERED = (
     schema.MEMORY_ROWS.index(name) for name in ("held_acceleration", "held_command", "held_age", "link_bad",
                                                 "delivered"))
-#: Rows of the ``trucks`` block after the parameters, derived from them at reset.
-DERIVED_TRUCK_ROWS = ("one_minus_decay", "delay_steps", "p_good_to_bad", "p_bad_to_good")
-_N_PARAMETERS = len(schema.TRUCK_PARAMETER_NAMES)
-_DELAY_STEPS, _GOOD_TO_BAD, _BAD_TO_GOOD = (_N_PARAMETERS + DERIVED_TRUCK_ROWS.index(name)
+#: Rows of ``memory`` derived from the parameters at reset.
+_DELAY_STEPS, _GOOD_TO_BAD, _BAD_TO_GOOD = (schema.MEMORY_ROWS.index(name)
                                             for name in ("delay_steps", "p_good_to_bad", "p_bad_to_good"))
+#: A memory block of at least these many rows holds the noise rows, and all rows (the links').
+_WITH_NOISE, _WITH_LINKS = schema.memory_rows(True, False), schema.memory_rows(True, True)
 _GILBERT_ELLIOTT = schema.LOSS_MODELS.index("gilbert_elliott")
 #: A delay within this fraction of a period of a whole number of periods counts as that number.
 DELAY_TOLERANCE = 1e-9
@@ -193,27 +193,40 @@ def standard_normal(streams, b):
 def start_row(messages, memory, trucks, platoon, b, dt, loss_model, noise_std):
     """Row b at equilibrium: the derived link rows, every slot of the message history
     holding the equilibrium message, each follower holding it as sent d_i periods ago.
-    Returns whether the row's V2V is ideal (no follower's link delays or loses), which
-    lets the step skip the history (:func:`relays`)."""
+    Returns 1 where the row's V2V is ideal (no follower's link delays or loses), which
+    lets the step skip the history (:func:`relays`), 0 where it is not, and -1 where the
+    row needs rows the memory block lacks (schema.memory_rows: a link that delays or
+    loses, or a noisy sensor): the row is then set up as ideal and exact, so that nothing
+    reads or writes the missing rows, and the caller raises."""
+    has_noise, has_links = memory.shape[0] >= _WITH_NOISE, memory.shape[0] >= _WITH_LINKS
     platoon[_LOSS_MODEL, b] = loss_model
-    ideal = True
+    fits = True
     for q in range(len(_NOISE_STD)):
-        platoon[_NOISE_STD[q], b] = noise_std[q]
+        if noise_std[q] > 0.0 and not has_noise:
+            fits = False
+        platoon[_NOISE_STD[q], b] = noise_std[q] if has_noise else 0.0
+    ideal = True
     for i in range(trucks.shape[2]):
         d = delay_steps(trucks[_DELAY, b, i], dt)
-        fail, recover = link_transitions(trucks[_LOSS, b, i], trucks[_BURST, b, i], loss_model)
-        trucks[_DELAY_STEPS, b, i], trucks[_GOOD_TO_BAD, b, i], trucks[_BAD_TO_GOOD, b, i] = d, fail, recover
         if i >= 1 and (d > 0 or trucks[_LOSS, b, i] > 0.0):
             ideal = False
-        for slot in range(messages.shape[0]):
-            messages[slot, _SENT_ACC, b, i] = 0.0
-            messages[slot, _SENT_COMMAND, b, i] = 0.0
-        memory[_HELD_ACC, b, i], memory[_HELD_COMMAND, b, i] = 0.0, 0.0
-        memory[_HELD_AGE, b, i] = d if i >= 1 else 0.0  # the leader receives nothing: delivered, age 0, always
-        memory[_LINK_BAD, b, i], memory[_DELIVERED, b, i] = 0.0, 1.0
-        for q in range(len(_NOISE)):
-            memory[_NOISE[q], b, i] = 0.0
-    return ideal
+        if has_noise:
+            for q in range(len(_NOISE)):
+                memory[_NOISE[q], b, i] = 0.0
+        if has_links:
+            fail, recover = link_transitions(trucks[_LOSS, b, i], trucks[_BURST, b, i], loss_model)
+            memory[_DELAY_STEPS, b, i], memory[_GOOD_TO_BAD, b, i], memory[_BAD_TO_GOOD, b, i] = d, fail, recover
+            for slot in range(messages.shape[0]):
+                messages[slot, _SENT_ACC, b, i] = 0.0
+                messages[slot, _SENT_COMMAND, b, i] = 0.0
+            memory[_HELD_ACC, b, i], memory[_HELD_COMMAND, b, i] = 0.0, 0.0
+            memory[_HELD_AGE, b, i] = d if i >= 1 else 0.0  # the leader receives nothing: delivered, age 0, always
+            memory[_LINK_BAD, b, i], memory[_DELIVERED, b, i] = 0.0, 1.0
+    if not ideal and not has_links:
+        fits = False
+    if not fits:
+        return -1
+    return 1 if ideal else 0
 
 
 @inline
@@ -254,7 +267,7 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
     for i in range(1, memory.shape[2]):
         lost = False
         if draws and trucks[_LOSS, b, i] > 0.0:
-            fail, recover = trucks[_GOOD_TO_BAD, b, i], trucks[_BAD_TO_GOOD, b, i]
+            fail, recover = memory[_GOOD_TO_BAD, b, i], memory[_BAD_TO_GOOD, b, i]
             u = next_uniform(streams, b)
             if first:  # stationary: bad with probability fail / (fail + recover) = the loss rate
                 bad = u < fail / (fail + recover)
@@ -266,7 +279,7 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
             lost = bad and not first
         memory[_DELIVERED, b, i] = 0.0 if lost else 1.0
         if not lost:
-            d = int(trucks[_DELAY_STEPS, b, i])  # <= depth - 1: the history is as deep as the longest delay needs
+            d = int(memory[_DELAY_STEPS, b, i])  # <= depth - 1: the history is as deep as the longest delay needs
             slot = now - d if now >= d else now - d + depth
             memory[_HELD_ACC, b, i] = messages[slot, _SENT_ACC, b, i - 1]
             memory[_HELD_COMMAND, b, i] = messages[slot, _SENT_COMMAND, b, i - 1]

@@ -13,8 +13,9 @@ check it against an independent numpy/scipy oracle (tests/oracle.py).
 
 It works row by row (one platoon at a time, all its phases at once, so a row
 stays in cache), on the blocks of :class:`platoon_gym.batch.PlatoonBatch`:
-``state`` (STATE_FIELDS, batch, trucks), ``trucks`` (TRUCK_PARAMETERS and
-1 - exp(-dt/tau), batch, trucks) and ``platoon`` (PLATOON_FIELDS, batch).
+``state`` (STATE_FIELDS, batch, trucks), ``trucks`` (TRUCK_PARAMETERS, batch,
+trucks), ``memory`` (the leading schema.MEMORY_ROWS, batch, trucks) and
+``platoon`` (PLATOON_FIELDS, batch).
 It reads the state block ``previous`` and writes ``state``: the same block
 (stepped in place), or a new one when the caller has published the old one.
 """
@@ -38,10 +39,8 @@ POSITION, GAP, ERROR, SPEED, ACCELERATION, COMMANDED, APPLIED = (
 ACC_BEFORE = schema.MEMORY_ROWS.index("acceleration_before")
 TAU, H, R, LENGTH, U_MIN, U_MAX = (schema.TRUCK_PARAMETER_NAMES.index(name)
                                    for name in ("tau", "h", "r", "L", "u_min", "u_max"))
-#: The first row of ``trucks`` after the parameters (comm.DERIVED_TRUCK_ROWS): 1 - exp(-dt/tau),
-#: from which the ZOH coefficients follow.
-ONE_MINUS_E = len(schema.TRUCK_PARAMETER_NAMES) + comm.DERIVED_TRUCK_ROWS.index("one_minus_decay")
-N_TRUCK_ROWS = len(schema.TRUCK_PARAMETER_NAMES) + len(comm.DERIVED_TRUCK_ROWS)
+#: The memory row 1 - exp(-dt/tau), from which the ZOH coefficients follow.
+ONE_MINUS_E = schema.MEMORY_ROWS.index("one_minus_decay")
 LEADER_COMMAND, V_REF, DISTURBANCE, K1, K2, K3 = (
     schema.PLATOON_FIELDS.index(name) for name in ("leader_command", "v_ref", "disturbance", "leader_k1",
                                                    "leader_k2", "leader_k3"))
@@ -165,7 +164,7 @@ def _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader,
             u = dynamics.saturate(c, trucks[U_MIN, b, i], trucks[U_MAX, b, i])
             a = previous[ACCELERATION, b, i]
             memory[ACC_BEFORE, b, i] = a
-            aa, au, va, vu, sa, su = dynamics.zoh_coefficients(trucks[TAU, b, i], trucks[ONE_MINUS_E, b, i], dt)
+            aa, au, va, vu, sa, su = dynamics.zoh_coefficients(trucks[TAU, b, i], memory[ONE_MINUS_E, b, i], dt)
             s_new, v_new, a_new = dynamics.truck_zoh(previous[POSITION, b, i], previous[SPEED, b, i], a, u, dt,
                                                      sa, su, va, vu, aa, au)  # fmt: skip
             gap = dynamics.gap_to_predecessor(s_ahead, s_new, trucks[LENGTH, b, i])
@@ -387,12 +386,13 @@ def observe_rows(rows, state, memory, messages, trucks, platoon, counters, contr
 def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state, memory, messages, trucks, platoon,
                 counters, leader, dt):  # fmt: skip
     """Put ``rows`` at equilibrium at V0: per-truck parameters ``values`` (len(TRUCK_PARAMETERS),
-    len(rows), m) and the rows derived from them (comm.DERIVED_TRUCK_ROWS), the leader's
+    len(rows), m) and the memory rows derived from them, the leader's
     ``gains`` (len(rows), 3) and its exact transition (kept where the row's leader is the one it
     had), every truck at v_ref at its desired gap plus ``errors`` [m], zero acceleration, input
     and controller state, step 0, and communication at equilibrium (comm.start_row) with the
     rows' loss model and sensor noise stds. (The switching pointer and the streams are the
-    batch's to set.)"""
+    batch's to set.) Raises ValueError if a row needs memory rows the block lacks."""
+    misfit = np.zeros(rows.size, dtype=np.bool_)
     for k in prange(rows.size):
         b = rows[k]
         k1, k2, k3 = gains[k, 0], gains[k, 1], gains[k, 2]
@@ -406,7 +406,7 @@ def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state
             for i in range(state.shape[2]):
                 trucks[p, b, i] = values[p, k, i]
         for i in range(state.shape[2]):
-            trucks[ONE_MINUS_E, b, i] = dynamics.one_minus_decay(trucks[TAU, b, i], dt)
+            memory[ONE_MINUS_E, b, i] = dynamics.one_minus_decay(trucks[TAU, b, i], dt)
             for f in range(state.shape[0]):
                 state[f, b, i] = 0.0
             state[SPEED, b, i] = v_ref[k]
@@ -422,9 +422,14 @@ def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state
         platoon[V_REF, b] = v_ref[k]
         platoon[DISTURBANCE, b] = 0.0
         platoon[K1, b], platoon[K2, b], platoon[K3, b] = k1, k2, k3
-        counters[IDEAL_V2V, b] = comm.start_row(messages, memory, trucks, platoon, b, dt, loss_model, noise_std)
+        fit = comm.start_row(messages, memory, trucks, platoon, b, dt, loss_model, noise_std)
+        counters[IDEAL_V2V, b] = 1 if fit != 0 else 0
+        misfit[k] = fit < 0
         counters[STEP_COUNT, b] = 0
         counters[ACTIVE, b] = 1
+    if misfit.any():
+        raise ValueError("a row has links that delay or lose messages, or noisy sensors, but its batch was built "
+                         "without their memory rows (PlatoonBatch links / noisy)")
 
 
 #: On one thread, and on numba's threads: each new leader costs two 6x6 matrix exponentials

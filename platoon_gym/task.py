@@ -71,8 +71,12 @@ class PlatoonTask:
         m = config.platoon.n_trucks
         self.n_trucks = m
         self.n_controlled = m - 1 if config.control == "all" else 1
+        distinct = list({id(c): c for c in configs}.values())
+        #: no row's links can delay or lose a message (info's V2V arrays are then constants)
+        self._ideal_links = all(c.ideal_v2v for c in distinct)
         self.batch = PlatoonBatch(n_platoons, m, config.dt, config.platoon.leader_saturation,
-                                  message_depth=1 + max(c.max_delay_steps for c in {id(c): c for c in configs}.values()))
+                                  message_depth=1 + max(c.max_delay_steps for c in distinct),
+                                  noisy=any(c.sensor_noise_std.any() for c in distinct), links=not self._ideal_links)
         self.controlled = np.tile(np.arange(1, 1 + self.n_controlled, dtype=np.int64), (n_platoons, 1))
         ego = config.control == "ego"
         # every follower's float64 observation, which the baseline followers of ego mode read
@@ -103,8 +107,6 @@ class PlatoonTask:
         self._generator_of_row: list[np.random.Generator | None] = [None] * n_platoons
         self._handles = np.zeros((n_platoons, 3), dtype=np.int64)  # their platoon_gym.draws handles
         self._has_generator = np.zeros(n_platoons, dtype=bool)
-        #: no row's links can delay or lose a message (info's V2V arrays are then constants)
-        self._ideal_links = all(c.ideal_v2v for c in {id(c): c for c in configs}.values())
         self._published_links: tuple[np.ndarray, np.ndarray] | None = None
 
 
@@ -304,12 +306,10 @@ class PlatoonTask:
         the batch's blocks, which it then never writes again (see platoon_gym.batch);
         otherwise every array is a copy."""
         b = self.batch
-        parameters = len(TRUCK_PARAMETER_NAMES)
         if publish:
             state, trucks = (_read_only(b.publish(block)) for block in ("state", "trucks"))
-            trucks = trucks[:parameters]
         else:
-            state, trucks = b.state[:, rows].copy(), b.trucks[:parameters, rows].copy()
+            state, trucks = b.state[:, rows].copy(), b.trucks[:, rows].copy()
         links = self._links(rows, publish)
         return self._assemble(b.time[rows], state, trucks, b.platoon[kernel.DISTURBANCE, rows].copy(),
                               self.flags[:, rows].copy(), self.scores[:, rows].copy(), self.controlled[rows, 0] + 1,
@@ -321,7 +321,7 @@ class PlatoonTask:
         b = self.batch
         links = self._links(row)
         return self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, b.state[:, row].copy(),
-                              b.trucks[: len(TRUCK_PARAMETER_NAMES), row].copy(),
+                              b.trucks[:, row].copy(),
                               float(b.platoon[kernel.DISTURBANCE, row]), self.flags[:, row].tolist(),
                               self.scores[:, row].tolist(), int(self.controlled[row, 0]) + 1, links)  # fmt: skip
 

@@ -60,10 +60,14 @@ def test_the_ideal_link_shortcut_equals_the_message_history(noise):
     # platoon forced through broadcast and deliver must give every bit of the observation
     from platoon_gym import kernel
 
+    from platoon_gym.batch import PlatoonBatch
+
     cacc = make_baseline("cacc", dt=0.1)
     runs = []
     for shortcut in (True, False):
         env = PlatoonEnv(**HET, initial_spacing_error_std=0.3, sensor_noise=noise)
+        old = env.task.batch  # an ideal platoon's batch holds no link rows: give it all of them
+        env.task.batch = PlatoonBatch(1, old.n_trucks, old.dt, old.leader_saturation, noisy=True, links=True)
         obs, _ = env.reset(seed=9)
         batch = env.task.batch
         assert batch.counters[kernel.IDEAL_V2V, 0] == 1

@@ -278,3 +278,60 @@ def test_compiled_code_is_cached_where_numba_cache_dir_says(tmp_path):
         where[name] = done.stdout.strip()
     assert where["set"].startswith(str(tmp_path))
     assert where["unset"] == os.path.join(os.path.dirname(kernel.__file__), "__pycache__")
+
+
+MEMORY_CASES = [  # (env kwargs, whether it holds the noise rows, the link rows)
+    ({}, False, False),
+    (dict(sensor_noise={"gap": 0.1}), True, False),
+    (dict(v2v_delay=0.2), True, True),  # the link rows follow the noise rows
+    (dict(v2v_loss=0.3, v2v_loss_model="gilbert_elliott", v2v_burst_length=3.0, sensor_noise={"speed": 0.1}), True, True),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("kwargs,noisy,links", MEMORY_CASES)
+def test_a_batch_holds_only_the_memory_rows_its_config_uses_and_steps_as_with_all(kwargs, noisy, links):
+    from platoon_gym.batch import PlatoonBatch
+    from platoon_gym.vector_env import PlatoonVectorEnv
+
+    config = {**platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"], "duration": 2.0, **kwargs}  # autoresets
+    sized, full = PlatoonVectorEnv(5, **config), PlatoonVectorEnv(5, **config)
+    batch = sized.task.batch
+    assert batch.memory.shape[0] == schema.memory_rows(noisy, links)
+    assert batch.memory.shape[0] == 2 + 4 * noisy + 8 * links
+    assert (batch.messages.shape[0] > 0) == links
+    old = full.task.batch  # the same batch with every memory row and a deep history
+    full.task.batch = PlatoonBatch(5, old.n_trucks, old.dt, old.leader_saturation, message_depth=4, noisy=True,
+                                   links=True)  # fmt: skip
+    outs = [env.reset(seed=7) for env in (sized, full)]
+    rng = np.random.default_rng(0)
+    for _ in range(45):
+        action = 0.5 * rng.uniform(-1, 1, sized.action_space.shape)
+        outs = [env.step(action) for env in (sized, full)]
+        (obs, reward, *_, info), (obs_full, reward_full, *_, info_full) = outs
+        np.testing.assert_array_equal(obs, obs_full)
+        np.testing.assert_array_equal(reward, reward_full)
+        for key in ("gap", "speed", "acceleration", "v2v_delivered", "v2v_message_age", "tau"):
+            np.testing.assert_array_equal(info[key], info_full[key], err_msg=key)
+
+
+def test_a_reset_that_needs_memory_rows_its_batch_lacks_raises():
+    """A batch built without link or noise rows refuses a row whose links delay or whose
+    sensors are noisy, rather than writing past its memory block."""
+    from platoon_gym.batch import PlatoonBatch
+    from platoon_gym.params import realise_rows
+    from platoon_gym.scenarios import make_scenario
+
+    config = PlatoonEnv(**platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"], v2v_delay=0.3).config
+    rng = np.random.default_rng(0)
+    realised = realise_rows(config.platoon, [rng])
+    disturbance = make_scenario(config.scenario, config.scenario_params, rng)
+    start = (np.zeros(1), realised, np.full(1, 20.0), disturbance, np.zeros((1, config.platoon.n_trucks)))
+    batch = PlatoonBatch(1, config.platoon.n_trucks, config.dt, links=False)
+    with pytest.raises(ValueError, match="without their memory rows"):
+        batch.set_rows(*start)
+    assert batch.counters[kernel.IDEAL_V2V, 0] == 1  # so that no step touches the missing rows
+    exact = realise_rows(PlatoonEnv(**platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"]).config.platoon, [rng])
+    batch = PlatoonBatch(1, config.platoon.n_trucks, config.dt, noisy=False, links=False)
+    with pytest.raises(ValueError, match="without their memory rows"):
+        batch.set_rows(np.zeros(1), exact, *start[2:], noise_std=np.array([0.0, 0.1, 0.0, 0.0]))
+    assert not batch.platoon[list(schema.PLATOON_FIELDS.index(f"noise_{q}") for q in schema.NOISY_MEASUREMENTS), 0].any()
