@@ -84,17 +84,19 @@ BOUNDARY_TOLERANCE = 1e-9
 
 @inline
 def _commands(lo, hi, actions, controlled, base_actions, use_base, trucks, commands, counters):
-    """Commanded accelerations of all followers: the baseline's where ``use_base``
-    (ego mode), overwritten by the agent's for the controlled ones."""
+    """Commanded accelerations of all followers of rows lo..hi into ``commands`` (hi - lo,
+    trucks - 1): the baseline's where ``use_base`` (ego mode), overwritten by the agent's
+    for the controlled ones."""
     for b in range(lo, hi):
         if not counters[ACTIVE, b]:
             continue
         if use_base:
             for i in range(1, commands.shape[1] + 1):
-                commands[b, i - 1] = action_to_command(base_actions[b, i - 1], trucks[U_MIN, b, i], trucks[U_MAX, b, i])
+                commands[b - lo, i - 1] = action_to_command(base_actions[b, i - 1], trucks[U_MIN, b, i],
+                                                            trucks[U_MAX, b, i])  # fmt: skip
         for j in range(controlled.shape[1]):
             i = controlled[b, j]
-            commands[b, i - 1] = action_to_command(actions[b, j], trucks[U_MIN, b, i], trucks[U_MAX, b, i])
+            commands[b - lo, i - 1] = action_to_command(actions[b, j], trucks[U_MIN, b, i], trucks[U_MAX, b, i])
 
 
 @jit  # not inlined: the rare path stays out of the hot loop
@@ -160,7 +162,7 @@ def _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader,
         counters[STEP_COUNT, b] += 1
         s_ahead = s1
         for i in range(1, state.shape[2]):
-            c = commands[b, i - 1]
+            c = commands[b - lo, i - 1]
             u = dynamics.saturate(c, trucks[U_MIN, b, i], trucks[U_MAX, b, i])
             a = previous[ACCELERATION, b, i]
             memory[ACC_BEFORE, b, i] = a
@@ -297,7 +299,7 @@ def _observe(rows, state, memory, messages, trucks, platoon, counters, controlle
 
 
 def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, use_base, memory,
-           messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, commands, weights,
+           messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights,
            n_steps, scores, flags, agent_terms, follower_obs, scalars):  # fmt: skip
     """Every phase of the step for the rows lo..hi, which stay in cache meanwhile. The
     baseline followers of ego mode (``use_base``) read ``follower_obs``; ``agent_terms``
@@ -306,6 +308,7 @@ def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, use_ba
     as *args, which numba cannot inline."""
     dt, mode, bound = scalars
     sums = np.zeros((N_FOLLOWER_TERMS, 1, 1))
+    commands = np.zeros((hi - lo, state.shape[2] - 1))  # the followers' commands, read by the physics
     write_agent_terms = agent_terms.shape[0] == N_TERMS and agent_terms.shape[1] == state.shape[1]
     _commands(lo, hi, actions, controlled, base_actions, use_base, trucks, commands, counters)
     _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader, w_table, w_count, switch_times,
@@ -334,7 +337,7 @@ def _finite(actions):
 
 @jit
 def step(actions, base_actions, previous, state, in_place, obs, use_base, memory, messages,
-         trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, commands, weights, n_steps, scores,
+         trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps, scores,
          flags, agent_terms, follower_obs, dt, mode, bound):  # fmt: skip
     """One control period of every active row (see the module docstring); inactive
     rows keep their state. Writes ``obs`` (float32) for every row and, if asked,
@@ -347,14 +350,14 @@ def step(actions, base_actions, previous, state, in_place, obs, use_base, memory
     for lo in range(0, n_rows, CHUNK):
         _chunk_inlined(lo, min(lo + CHUNK, n_rows), actions, base_actions, previous, state, in_place, obs,
                        use_base, memory, messages, trucks, platoon, counters, leader, w_table, w_count,
-                       switch_times, controlled, commands, weights, n_steps, scores, flags, agent_terms, follower_obs,
+                       switch_times, controlled, weights, n_steps, scores, flags, agent_terms, follower_obs,
                        (dt, mode, bound))  # fmt: skip
     return True
 
 
 @parallel_jit
 def step_parallel(actions, base_actions, previous, state, in_place, obs, use_base, memory,
-                  messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, commands, weights,
+                  messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights,
                   n_steps, scores, flags, agent_terms, follower_obs, dt, mode, bound):  # fmt: skip
     """:func:`step` with the chunks shared among numba's threads (NUMBA_NUM_THREADS): rows
     are independent, so it gives the same bits; it pays off from PARALLEL_ROWS rows on."""
@@ -365,7 +368,7 @@ def step_parallel(actions, base_actions, previous, state, in_place, obs, use_bas
         _chunk_called(chunk * CHUNK, min(chunk * CHUNK + CHUNK, n_rows), actions, base_actions, previous, state,
                       in_place, obs, use_base, memory, messages, trucks, platoon, counters,
                       leader,
-                      w_table, w_count, switch_times, controlled, commands, weights, n_steps, scores, flags,
+                      w_table, w_count, switch_times, controlled, weights, n_steps, scores, flags,
                       agent_terms, follower_obs, (dt, mode, bound))  # fmt: skip
     return True
 

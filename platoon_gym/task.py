@@ -95,7 +95,6 @@ class PlatoonTask:
         self.scores = np.zeros((len(REWARD_TERMS) + 1, n_platoons))  # terms, then the reward
         self.flags = np.zeros((len(kernel.FLAGS), n_platoons), dtype=bool)
         self.agent_terms = np.zeros((len(REWARD_TERMS), n_platoons, m - 1) if agent_rewards else (1, 1, 1))
-        self._commands = np.zeros((n_platoons, m - 1))
         self._no_base = np.zeros((1, 1))
         self._warned_leader_zero = False
         self._scenario_cache: dict[tuple, Any] = {}  # a choice's cache key -> Disturbance
@@ -274,7 +273,7 @@ class PlatoonTask:
         if self._arguments[0] != b.layout_version:
             self._arguments = (b.layout_version, (
                 self.follower_policy is not None, b.memory, b.messages, b.trucks, b.platoon, b.counters, b.leader, b.w_table,
-                b.w_count, b.switch_times, self.controlled, self._commands, self.weights, self.n_steps, self.scores,
+                b.w_count, b.switch_times, self.controlled, self.weights, self.n_steps, self.scores,
                 self.flags, self.agent_terms, self.follower_obs, b.dt, b.mode, LEADER_DIVERGENCE_BOUND))  # fmt: skip
         return self._arguments
 
