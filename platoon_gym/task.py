@@ -336,7 +336,8 @@ class PlatoonTask:
         if not publish:
             return np.ones(shape, dtype=bool), np.zeros(shape)
         if self._published_links is None or self._published_links[0].shape != shape:
-            self._published_links = tuple(_read_only(np.full(shape, value)) for value in (True, 0.0))
+            # one truck row seen by every platoon: read-only, and no memory per platoon
+            self._published_links = tuple(np.broadcast_to(np.full(self.n_trucks, value), shape) for value in (True, 0.0))
         return self._published_links
 
     def _assemble(self, time, state, trucks, disturbance, flags, scores, ego, links) -> dict[str, Any]:
