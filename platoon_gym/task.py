@@ -107,6 +107,8 @@ class PlatoonTask:
         self._handles = np.zeros((n_platoons, 3), dtype=np.int64)  # their platoon_gym.draws handles
         self._has_generator = np.zeros(n_platoons, dtype=bool)
         self._published_links: tuple[np.ndarray, np.ndarray] | None = None
+        #: a truck row of ideal V2V's info arrays: delivered, at age 0 [s] (never handed out itself)
+        self._ideal_truck_row = (np.ones(m, dtype=bool), np.zeros(m))
 
 
     # --- reset ------------------------------------------------------------------------------
@@ -332,12 +334,15 @@ class PlatoonTask:
         b = self.batch
         if not self._ideal_links:
             return b.memory[_DELIVERED, rows] > 0, b.memory[_HELD_AGE, rows] * b.dt
-        shape = b.counters[kernel.STEP_COUNT, rows].shape + (self.n_trucks,)  # () for one row, int
+        delivered, age = self._ideal_truck_row
+        if type(rows) is int:  # the single env, every step: copies of the one row (np.ones took 3 times longer)
+            return delivered.copy(), age.copy()
+        shape = b.counters[kernel.STEP_COUNT, rows].shape + (self.n_trucks,)
         if not publish:
             return np.ones(shape, dtype=bool), np.zeros(shape)
         if self._published_links is None or self._published_links[0].shape != shape:
-            # one truck row seen by every platoon: read-only, and no memory per platoon
-            self._published_links = tuple(np.broadcast_to(np.full(self.n_trucks, value), shape) for value in (True, 0.0))
+            # the one row seen by every platoon: read-only, and no memory per platoon
+            self._published_links = (np.broadcast_to(delivered, shape), np.broadcast_to(age, shape))
         return self._published_links
 
     def _assemble(self, time, state, trucks, disturbance, flags, scores, ego, links) -> dict[str, Any]:

@@ -280,3 +280,22 @@ def test_extreme_actions_never_produce_nan():
         assert np.all(np.isfinite(obs)) and np.isfinite(reward)
         if terminated or truncated:
             env.reset()
+
+
+@pytest.mark.parametrize("env_kwargs", [{}, dict(v2v_delay=0.2, v2v_loss=0.1)])
+def test_every_info_array_of_a_step_is_new_and_stays_as_it_was(env_kwargs):
+    """Gymnasium's checker refuses two calls' arrays that share memory, and a caller may keep an info."""
+    env = gym.make("PlatoonGym/Heterogeneous-v1", **env_kwargs)
+    _, info = env.reset(seed=0)
+    infos = [info]
+    for _ in range(3):
+        infos.append(env.step(env.action_space.sample())[-1])
+    arrays = [{k: v for k, v in info.items() if isinstance(v, np.ndarray)} for info in infos]
+    kept = [{k: v.copy() for k, v in a.items()} for a in arrays]
+    assert {"v2v_delivered", "v2v_message_age", "tau", "gap"} <= set(arrays[0])
+    for earlier, later in zip(arrays, arrays[1:]):
+        for key in earlier:
+            assert not np.shares_memory(earlier[key], later[key]), key
+    for a, copies in zip(arrays, kept):
+        for key, value in copies.items():
+            np.testing.assert_array_equal(a[key], value, err_msg=key)
