@@ -242,6 +242,11 @@ def main(argv: list[str] | None = None) -> None:
     base, peak = peak_memory_mb(n_memory, 320)
     rows.append((f"peak memory, vector env N = {n_memory} x 10, random actions through autoresets",
                  f"{peak:.0f} MB above a {base:.0f} MB interpreter", ""))  # fmt: skip
+    n_small = n_memory // 4  # the peak's two parts: what grows with N, and what does not
+    per_platoon = (peak - peak_memory_mb(n_small, 320)[1]) / (n_memory - n_small)
+    rows.append((f"narrower: that peak split into what grows with N (the slope between N = {n_small} and {n_memory}) "
+                 "and what does not (the threaded code and its threads)",
+                 f"{per_platoon * n_memory:.0f} MB + {peak - per_platoon * n_memory:.0f} MB", ""))  # fmt: skip
 
     if not args.skip_ppo:
         import torch

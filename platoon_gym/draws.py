@@ -12,7 +12,10 @@ those addresses, and the compiled functions here call them directly:
 * :func:`random_into` is ``Generator.random(out=...)``: ``next_double`` per number;
 * :func:`shuffle` is ``Generator.shuffle`` of a 1-D array: Fisher-Yates from the
   last element down, each index drawn by numpy's ``random_interval`` (a mask of
-  the next power of two, ``next_uint32`` below 2^32, rejection above ``i``).
+  the next power of two, ``next_uint32`` below 2^32, rejection above ``i``);
+* :func:`int64_seeds` is ``Generator.integers`` over the whole int64 range (the
+  seed of a row's stream, platoon_gym.comm): numpy draws a range of 2^64 numbers
+  as its low end plus one ``next_uint64``, modulo 2^64.
 
 Both advance the generator exactly as numpy's methods do (tests/test_draws.py
 checks numbers and the stream after them for every bit generator numpy ships).
@@ -32,23 +35,28 @@ from numba.extending import intrinsic
 
 from platoon_gym._jit import jit
 
-#: Columns of :func:`generator_handles`: the state's address, then two functions of it.
-STATE, NEXT_DOUBLE, NEXT_UINT32 = range(3)
+#: Columns of :func:`generator_handles`: the state's address, then three functions of it.
+HANDLE_COLUMNS = ("state", "next_double", "next_uint32", "next_uint64")
+STATE, NEXT_DOUBLE, NEXT_UINT32, NEXT_UINT64 = range(len(HANDLE_COLUMNS))
 
 
 def generator_handles(rngs: Sequence[np.random.Generator]) -> np.ndarray:
-    """(len(rngs), 3) int64: per generator the addresses of its state, ``next_double`` and
-    ``next_uint32``. Valid while the generators live: keep them referenced."""
-    out = np.empty((len(rngs), 3), dtype=np.int64)
+    """(len(rngs), len(HANDLE_COLUMNS)) int64: per generator the addresses of its state,
+    ``next_double``, ``next_uint32`` and ``next_uint64``. Valid while the generators live:
+    keep them referenced."""
+    out = np.empty((len(rngs), len(HANDLE_COLUMNS)), dtype=np.int64)
     for k, rng in enumerate(rngs):
         bitgen = _bitgen_fields(rng.bit_generator.capsule)
-        out[k] = (bitgen[_BITGEN_STATE], bitgen[_BITGEN_NEXT_DOUBLE], bitgen[_BITGEN_NEXT_UINT32])
+        out[k] = (bitgen[_BITGEN_STATE], bitgen[_BITGEN_NEXT_DOUBLE], bitgen[_BITGEN_NEXT_UINT32],
+                  bitgen[_BITGEN_NEXT_UINT64])  # fmt: skip
     return out
 
 
 #: numpy's bitgen_t (numpy/random/bitgen.h): the state, then next_uint64, next_uint32, next_double
 #: and next_raw, all pointers; a BitGenerator's ``capsule`` holds one
-_BITGEN_STATE, _BITGEN_NEXT_UINT32, _BITGEN_NEXT_DOUBLE = 0, 2, 3
+_BITGEN_STATE, _BITGEN_NEXT_UINT64, _BITGEN_NEXT_UINT32, _BITGEN_NEXT_DOUBLE = 0, 1, 2, 3
+#: -2^63 as the uint64 numpy adds to a draw of the whole int64 range
+_INT64_LOW = np.uint64(1 << 63)
 
 
 def _bitgen_fields(capsule) -> tuple[int, ...]:
@@ -78,6 +86,7 @@ def _caller(return_type, llvm_type):
 
 _next_double = _caller(types.float64, ir.DoubleType())
 _next_uint32 = _caller(types.uint32, ir.IntType(32))
+_next_uint64 = _caller(types.uint64, ir.IntType(64))
 
 
 @jit
@@ -111,3 +120,11 @@ def shuffle(handle, x):
     for i in range(x.size - 1, 0, -1):
         j = _random_interval(handle, i)
         x[i], x[j] = x[j], x[i]
+
+
+@jit
+def int64_seeds(handles, out):
+    """out[k] = ``integers(int64 min, int64 max, dtype=np.int64, endpoint=True)`` of the
+    generator behind ``handles[k]``: the low end plus one ``next_uint64``, modulo 2^64."""
+    for k in range(out.size):
+        out[k] = np.int64(_next_uint64(handles[k, NEXT_UINT64], handles[k, STATE]) + _INT64_LOW)

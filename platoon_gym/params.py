@@ -24,7 +24,7 @@ from typing import Any, Mapping, Sequence, Union
 import numpy as np
 
 from platoon_gym._jit import jit
-from platoon_gym.draws import generator_handles, random_into, shuffle
+from platoon_gym.draws import HANDLE_COLUMNS, generator_handles, random_into, shuffle
 from platoon_gym.leader import LeaderGains, gains_matching, monic_polynomial_from_poles
 from platoon_gym.schema import TRUCK_PARAMETER, TRUCK_PARAMETER_NAMES, TRUCK_PARAMETERS, Bounds, check_number
 
@@ -271,7 +271,7 @@ def realise_rows(config: PlatoonConfig, rngs: Sequence[np.random.Generator] | No
     if not config.draws:  # the same platoon every episode: realised once
         one = config.__dict__.get("_realised")
         if one is None:
-            one = _realise(config, np.zeros((1, 3), dtype=np.int64))
+            one = _realise(config, np.zeros((1, len(HANDLE_COLUMNS)), dtype=np.int64))
             object.__setattr__(config, "_realised", one)
         return RealisedRows(values=np.broadcast_to(one.values, (one.values.shape[0], n, m)),
                             permutation=np.broadcast_to(one.permutation, (n, m)),

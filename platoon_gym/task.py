@@ -19,7 +19,7 @@ from platoon_gym import kernel
 from platoon_gym.batch import PlatoonBatch, row_index
 from platoon_gym.buffers import BufferPool
 from platoon_gym.config import TaskConfig, check_reset_options
-from platoon_gym.draws import generator_handles
+from platoon_gym.draws import HANDLE_COLUMNS, generator_handles, int64_seeds
 from platoon_gym.leader import LeaderGains, leader_speed_dc_gain, leader_speed_zero
 from platoon_gym.observation import N_FEATURES
 from platoon_gym.params import realise_rows
@@ -31,7 +31,6 @@ from platoon_gym.schema import MEMORY_ROWS, STATE_FIELD_NAMES, TRUCK_PARAMETER_N
 #: (docs/model.md section 3: gains (18) with tau_1 < 1/3 under tight limits); the episode ends.
 LEADER_DIVERGENCE_BOUND = 1e4
 _SCENARIO_CACHE_SIZE = 256
-_INT64 = np.iinfo(np.int64)
 _DELIVERED, _HELD_AGE = (MEMORY_ROWS.index(name) for name in ("delivered", "held_age"))
 
 
@@ -104,7 +103,7 @@ class PlatoonTask:
         self._step = kernel.step_parallel if n_platoons >= kernel.PARALLEL_ROWS else kernel.step
         self._obs_pool = BufferPool()
         self._generator_of_row: list[np.random.Generator | None] = [None] * n_platoons
-        self._handles = np.zeros((n_platoons, 3), dtype=np.int64)  # their platoon_gym.draws handles
+        self._handles = np.zeros((n_platoons, len(HANDLE_COLUMNS)), dtype=np.int64)  # their platoon_gym.draws handles
         self._has_generator = np.zeros(n_platoons, dtype=bool)
         self._published_links: tuple[np.ndarray, np.ndarray] | None = None
         #: a truck row of ideal V2V's info arrays: delivered, at age 0 [s] (never handed out itself)
@@ -153,8 +152,8 @@ class PlatoonTask:
                         errors[k, 1:] = rng.normal(0.0, cfg.initial_spacing_error_std, size=m - 1)
             streams = None
             if cfg.draws_while_stepping:
-                streams = np.array([rng.integers(_INT64.min, _INT64.max, dtype=np.int64, endpoint=True)
-                                    for rng in self._generators_of(group_rows)], dtype=np.int64)  # fmt: skip
+                streams = np.empty(members.size, dtype=np.int64)  # each row's last draw, compiled
+                int64_seeds(group_handles, streams)
             self.batch.set_rows(group_rows, realised, np.full(members.size, cfg.platoon.v_ref), disturbances,
                                 errors, cfg.loss_model_index, cfg.sensor_noise_std, streams)  # fmt: skip
         if self.follower_state is not None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from platoon_gym.draws import generator_handles, random_into, shuffle
+from platoon_gym.draws import generator_handles, int64_seeds, random_into, shuffle
 
 BIT_GENERATORS = [np.random.PCG64, np.random.PCG64DXSM, np.random.MT19937, np.random.Philox, np.random.SFC64]
 
@@ -24,6 +24,11 @@ def test_random_and_shuffle_equal_the_generator_methods(bit_generator):
             shuffle(handle, x)
             theirs.shuffle(y)
             np.testing.assert_array_equal(x, y)
+            seeds = np.empty(2, dtype=np.int64)
+            int64_seeds(np.stack([handle, handle]), seeds)
+            want = theirs.integers(np.iinfo(np.int64).min, np.iinfo(np.int64).max, size=2, dtype=np.int64,
+                                   endpoint=True)  # fmt: skip
+            np.testing.assert_array_equal(seeds, want)
         # the streams agree afterwards, through every kind of draw
         np.testing.assert_array_equal(ours.integers(0, 1000, 5), theirs.integers(0, 1000, 5))
         np.testing.assert_array_equal(ours.normal(size=3), theirs.normal(size=3))
