@@ -17,7 +17,7 @@ those addresses, and the compiled functions here call them directly:
   seed of a row's stream, platoon_gym.comm): numpy draws a range of 2^64 numbers
   as its low end plus one ``next_uint64``, modulo 2^64.
 
-Both advance the generator exactly as numpy's methods do (tests/test_draws.py
+All three advance the generator exactly as numpy's methods do (tests/test_draws.py
 checks numbers and the stream after them for every bit generator numpy ships).
 They bypass the Generator's lock: use them where nothing else draws from the
 same generator at the same time (a batch's reset).

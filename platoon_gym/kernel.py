@@ -432,7 +432,7 @@ def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state
         counters[ACTIVE, b] = 1
     if misfit.any():
         raise ValueError("a row has links that delay or lose messages, or noisy sensors, but its batch was built "
-                         "without their memory rows (PlatoonBatch links / noisy)")
+                         "without their memory rows: build it with PlatoonBatch(..., noisy=True, links=True)")
 
 
 #: On one thread, and on numba's threads: each new leader costs two 6x6 matrix exponentials
