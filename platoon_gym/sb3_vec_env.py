@@ -168,7 +168,7 @@ class PlatoonSB3VecEnv(VecEnv):
         if ended.size:
             for i in np.flatnonzero(dones):
                 infos[i]["terminal_observation"] = obs[i].copy()
-            options = None if self.reset_options is None else [self.reset_options(r, None) for r in ended.tolist()]
+            options = None if self.reset_options is None else [self._drawn_options(r, None) for r in ended.tolist()]
             task.reset_rows(ended, options=options, obs_in_place=True)  # each from the generator the task keeps
             fresh = self._infos(ended)
             for j, row in enumerate(ended):
