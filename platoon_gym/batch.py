@@ -14,7 +14,9 @@ Storage, batch first, in blocks whose rows the schema names:
 * ``messages`` (depth, SENT, batch, trucks): the messages each truck sent over
   the last ``depth`` steps, a ring buffer as deep as the longest V2V delay needs
   (none where no link delays or loses);
-* ``trucks`` (TRUCK_PARAMETERS, batch, trucks): the realised parameters;
+* ``trucks`` (TRUCK_PARAMETERS, batch, trucks): the realised parameters; where every
+  row's links get the same parameters, all but the links', which the batch then holds once
+  (``link_parameters``, :func:`platoon_gym.schema.truck_parameter_rows`);
 * ``platoon`` (PLATOON_FIELDS, batch): the leader's controller output, its
   reference speed, the last disturbance, the leader's gains, the loss model
   and the sensor noise;
@@ -47,8 +49,8 @@ from platoon_gym.buffers import BufferPool, RowTrackedCopies
 from platoon_gym.leader import LeaderGains
 from platoon_gym.params import PlatoonParams, RealisedRows
 from platoon_gym.scenarios import TABLE_ROWS, Disturbance
-from platoon_gym.schema import (NOISY_MEASUREMENTS, PLATOON_FIELDS, SENT, STATE_FIELD_NAMES, TRUCK_PARAMETER_NAMES,
-                                 memory_rows)
+from platoon_gym.schema import (LINK_PARAMETER_NAMES, NOISY_MEASUREMENTS, PLATOON_FIELDS, SENT, STATE_FIELD_NAMES,
+                                 TRUCK_PARAMETER_NAMES, memory_rows, truck_parameter_rows)
 
 
 _NO_NOISE = np.zeros(len(NOISY_MEASUREMENTS))  # writable: numba compiles read-only arguments anew
@@ -68,10 +70,14 @@ class PlatoonBatch:
     """State and parameters of ``n_platoons`` platoons of ``n_trucks`` trucks."""
 
     def __init__(self, n_platoons: int, n_trucks: int, dt: float, leader_saturation: str = "total",
-                 message_depth: int = 1, noisy: bool = True, links: bool = True) -> None:
+                 message_depth: int = 1, noisy: bool = True, links: bool = True,
+                 link_parameters: np.ndarray | None = None) -> None:
         """``noisy``, ``links``: whether a row may have noisy sensors, or links that delay or
         lose messages (``message_depth`` messages deep); without them the batch holds none of
-        their memory rows, and a reset of a row that needs them raises ValueError."""
+        their memory rows, and a reset of a row that needs them raises ValueError.
+        ``link_parameters``: (LINK_PARAMETER_NAMES, n_trucks), the links' parameters of
+        every row (for ideal links only; a row reset with others keeps these); None: each
+        row's own, in the parameter block."""
         shape = (n_platoons, n_trucks)
         self.n_platoons, self.n_trucks, self.dt = n_platoons, n_trucks, float(dt)
         self.leader_saturation = leader_saturation
@@ -79,13 +85,25 @@ class PlatoonBatch:
         self.state = np.zeros((len(STATE_FIELD_NAMES), *shape))
         self.memory = np.zeros((memory_rows(noisy, links), *shape))
         self.messages = np.zeros((int(message_depth) if links else 0, len(SENT), *shape))
-        self.trucks = np.ones((len(TRUCK_PARAMETER_NAMES), *shape))
+        if link_parameters is not None:
+            if links:
+                raise ValueError("link_parameters: a batch whose links can delay or lose holds each row's own")
+            link_parameters = np.array(link_parameters, dtype=np.float64)  # a read-only copy of its own
+            if link_parameters.shape != (len(LINK_PARAMETER_NAMES), n_trucks):
+                raise ValueError(f"link_parameters must have shape ({len(LINK_PARAMETER_NAMES)}, {n_trucks}), "
+                                 f"got {link_parameters.shape}")
+            link_parameters.flags.writeable = False
+        self.link_parameters = link_parameters
+        # what the reset compares against, writable (numba compiles read-only arguments anew)
+        self._link_argument = np.zeros((0, n_trucks)) if link_parameters is None else link_parameters.copy()
+        self.trucks = np.ones((truck_parameter_rows(link_parameters is None), *shape))
         self.platoon = np.zeros((len(PLATOON_FIELDS), n_platoons))
         self.counters = np.zeros((len(kernel.COUNTERS), n_platoons), dtype=np.int64)
         self.counters[kernel.ACTIVE] = 1
         self.leader = np.zeros((n_platoons, 2, 4, 6))
         self.leader[..., :4] = np.eye(4)
-        self.permutation = np.tile(np.arange(n_trucks), (n_platoons, 1))
+        # int16 holds every truck index (n_trucks <= 1000) in a quarter of int64's memory
+        self.permutation = np.tile(np.arange(n_trucks, dtype=np.int16), (n_platoons, 1))
         self.has_params = np.zeros(n_platoons, dtype=bool)
         self.w_table = np.zeros((len(TABLE_ROWS), n_platoons, 1))
         self.w_count = np.zeros((2, n_platoons), dtype=np.int64)
@@ -163,7 +181,8 @@ class PlatoonBatch:
         noise = _NO_NOISE if noise_std is None else np.asarray(noise_std, dtype=np.float64)
         start = kernel.start_rows_parallel if rows.size >= kernel.PARALLEL_RESETS else kernel.start_rows
         start(rows, realised.values, realised.gains, v_ref, initial_spacing_error, int(loss_model), noise, state,
-              self.memory, self.messages, trucks, self.platoon, self.counters, self.leader, self.dt)  # fmt: skip
+              self.memory, self.messages, trucks, self.platoon, self.counters, self.leader, self.dt,
+              self._link_argument)  # fmt: skip
         self._trucks_copies.written(self._trucks_generation, rows)
         index = row_index(rows)
         self.counters[kernel.DRAWS, index] = streams is not None
@@ -216,7 +235,10 @@ class PlatoonBatch:
         if name in STATE_FIELD_NAMES:
             return self.state[STATE_FIELD_NAMES.index(name)]
         if name in TRUCK_PARAMETER_NAMES:
-            return self.trucks[TRUCK_PARAMETER_NAMES.index(name)]
+            k = TRUCK_PARAMETER_NAMES.index(name)
+            if k >= self.trucks.shape[0]:  # held once: every row's, read-only
+                return np.broadcast_to(self.link_parameters[k - self.trucks.shape[0]], self.state.shape[1:])
+            return self.trucks[k]
         if name in PLATOON_FIELDS:
             return self.platoon[PLATOON_FIELDS.index(name)]
         raise AttributeError(f"PlatoonBatch has no field {name!r}")
@@ -249,8 +271,8 @@ class ParamsView:
         b = self._batch
         if not b.has_params[row]:
             return None
-        values = {name: b.trucks[k, row].copy() for k, name in enumerate(TRUCK_PARAMETER_NAMES)}
+        values = {name: b.field(name)[row].copy() for name in TRUCK_PARAMETER_NAMES}
         gains = b.platoon[[kernel.K1, kernel.K2, kernel.K3], row].tolist()
         return PlatoonParams(values=values, v_ref=float(b.platoon[kernel.V_REF, row]),
                              leader_gains=LeaderGains(*gains), leader_saturation=b.leader_saturation,
-                             permutation=b.permutation[row].copy())  # fmt: skip
+                             permutation=b.permutation[row].astype(np.int64))  # fmt: skip

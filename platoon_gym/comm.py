@@ -190,8 +190,9 @@ def standard_normal(streams, b):
 
 
 @inline
-def start_row(messages, memory, trucks, platoon, b, dt, loss_model, noise_std):
-    """Row b at equilibrium: the derived link rows, every slot of the message history
+def start_row(messages, memory, parameters, platoon, b, dt, loss_model, noise_std):
+    """Row b at equilibrium, its realised ``parameters`` (TRUCK_PARAMETERS, trucks) given:
+    the derived link rows, every slot of the message history
     holding the equilibrium message, each follower holding it as sent d_i periods ago.
     Returns 1 where the row's V2V is ideal (no follower's link delays or loses), which
     lets the step skip the history (:func:`relays`), 0 where it is not, and -1 where the
@@ -206,15 +207,15 @@ def start_row(messages, memory, trucks, platoon, b, dt, loss_model, noise_std):
             fits = False
         platoon[_NOISE_STD[q], b] = noise_std[q] if has_noise else 0.0
     ideal = True
-    for i in range(trucks.shape[2]):
-        d = delay_steps(trucks[_DELAY, b, i], dt)
-        if i >= 1 and (d > 0 or trucks[_LOSS, b, i] > 0.0):
+    for i in range(parameters.shape[1]):
+        d = delay_steps(parameters[_DELAY, i], dt)
+        if i >= 1 and (d > 0 or parameters[_LOSS, i] > 0.0):
             ideal = False
         if has_noise:
             for q in range(len(_NOISE)):
                 memory[_NOISE[q], b, i] = 0.0
         if has_links:
-            fail, recover = link_transitions(trucks[_LOSS, b, i], trucks[_BURST, b, i], loss_model)
+            fail, recover = link_transitions(parameters[_LOSS, i], parameters[_BURST, i], loss_model)
             memory[_DELAY_STEPS, b, i], memory[_GOOD_TO_BAD, b, i], memory[_BAD_TO_GOOD, b, i] = d, fail, recover
             for slot in range(messages.shape[0]):
                 messages[slot, _SENT_ACC, b, i] = 0.0

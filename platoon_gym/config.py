@@ -19,8 +19,8 @@ import numpy as np
 from platoon_gym.params import PlatoonConfig
 from platoon_gym.rewards import resolve_reward_weights
 from platoon_gym.scenarios import check_scenario
-from platoon_gym.schema import (LOSS_MODELS, NOISY_MEASUREMENTS, SENSOR_NOISE_BOUNDS, SENSOR_NOISE_UNITS, Bounds,
-                                 check_number)
+from platoon_gym.schema import (LINK_PARAMETER_NAMES, LOSS_MODELS, NOISY_MEASUREMENTS, SENSOR_NOISE_BOUNDS,
+                                 SENSOR_NOISE_UNITS, Bounds, check_number)
 
 CONTROL_MODES = ("all", "ego")
 #: Task arguments and their defaults (PlatoonEnv's signature reads them from here).
@@ -86,6 +86,20 @@ class TaskConfig:
     def ideal_v2v(self) -> bool:
         """Whether every link delivers every message at once (no delay, no loss)."""
         return self.max_delay_steps == 0 and self.platoon.extremes("v2v_loss")[1] == 0
+
+    @functools.cached_property
+    def constant_link_parameters(self) -> np.ndarray | None:
+        """Where every episode's links are ideal and get the same parameters, those
+        (schema.LINK_PARAMETER_NAMES, n_trucks), read-only: none of them drawn, each the same
+        for every truck (so no ordering moves them); else None."""
+        if not self.ideal_v2v or set(LINK_PARAMETER_NAMES) & set(self.platoon.randomize or {}):
+            return None
+        fixed = self.platoon._draw_plan[0][-len(LINK_PARAMETER_NAMES):, 0]  # type: ignore[attr-defined]
+        if not (fixed == fixed[:, :1]).all():
+            return None
+        values = fixed.copy()
+        values.flags.writeable = False
+        return values
 
     @functools.cached_property
     def sensor_noise_std(self) -> np.ndarray:

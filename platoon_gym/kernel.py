@@ -387,15 +387,19 @@ def observe_rows(rows, state, memory, messages, trucks, platoon, counters, contr
 
 
 def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state, memory, messages, trucks, platoon,
-                counters, leader, dt):  # fmt: skip
+                counters, leader, dt, link_parameters):  # fmt: skip
     """Put ``rows`` at equilibrium at V0: per-truck parameters ``values`` (len(TRUCK_PARAMETERS),
     len(rows), m) and the memory rows derived from them, the leader's
     ``gains`` (len(rows), 3) and its exact transition (kept where the row's leader is the one it
     had), every truck at v_ref at its desired gap plus ``errors`` [m], zero acceleration, input
     and controller state, step 0, and communication at equilibrium (comm.start_row) with the
     rows' loss model and sensor noise stds. (The switching pointer and the streams are the
-    batch's to set.) Raises ValueError if a row needs memory rows the block lacks."""
+    batch's to set.) ``trucks`` holds the leading values (schema.truck_parameter_rows); the
+    others must equal ``link_parameters`` (what the batch holds once for every row).
+    Raises ValueError if a row needs memory rows the block lacks, or has other links' parameters."""
     misfit = np.zeros(rows.size, dtype=np.bool_)
+    other_links = np.zeros(rows.size, dtype=np.bool_)
+    held = trucks.shape[0]
     for k in prange(rows.size):
         b = rows[k]
         k1, k2, k3 = gains[k, 0], gains[k, 1], gains[k, 2]
@@ -405,9 +409,13 @@ def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state
         if not same_leader:
             dynamics.leader_transition_into(leader[b], k1, k2, k3, tau, h, dt)
             counters[LEADER_READY, b] = 1
-        for p in range(values.shape[0]):
+        for p in range(held):
             for i in range(state.shape[2]):
                 trucks[p, b, i] = values[p, k, i]
+        for p in range(held, values.shape[0]):
+            for i in range(state.shape[2]):
+                if values[p, k, i] != link_parameters[p - held, i]:
+                    other_links[k] = True
         for i in range(state.shape[2]):
             memory[ONE_MINUS_E, b, i] = dynamics.one_minus_decay(trucks[TAU, b, i], dt)
             for f in range(state.shape[0]):
@@ -425,7 +433,7 @@ def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state
         platoon[V_REF, b] = v_ref[k]
         platoon[DISTURBANCE, b] = 0.0
         platoon[K1, b], platoon[K2, b], platoon[K3, b] = k1, k2, k3
-        fit = comm.start_row(messages, memory, trucks, platoon, b, dt, loss_model, noise_std)
+        fit = comm.start_row(messages, memory, values[:, k], platoon, b, dt, loss_model, noise_std)
         counters[IDEAL_V2V, b] = 1 if fit != 0 else 0
         misfit[k] = fit < 0
         counters[STEP_COUNT, b] = 0
@@ -433,6 +441,9 @@ def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state
     if misfit.any():
         raise ValueError("a row has links that delay or lose messages, or noisy sensors, but its batch was built "
                          "without their memory rows: build it with PlatoonBatch(..., noisy=True, links=True)")
+    if other_links.any():
+        raise ValueError("a row's links have other parameters than the link_parameters its batch holds for every "
+                         "row: build the batch with link_parameters=None")
 
 
 #: On one thread, and on numba's threads: each new leader costs two 6x6 matrix exponentials

@@ -128,6 +128,17 @@ TRUCK_PARAMETERS: tuple[TruckParameter, ...] = (
 )
 TRUCK_PARAMETER_NAMES: tuple[str, ...] = tuple(p.name for p in TRUCK_PARAMETERS)
 TRUCK_PARAMETER: dict[str, TruckParameter] = {p.name: p for p in TRUCK_PARAMETERS}
+#: The links' parameters, the last TRUCK_PARAMETERS. Only a reset reads them (platoon_gym.comm
+#: derives the memory rows the step uses), so a batch whose every row gets the same values
+#: holds them once instead of as rows of its parameter block (:func:`truck_parameter_rows`).
+LINK_PARAMETER_NAMES: tuple[str, ...] = ("v2v_delay", "v2v_loss", "v2v_burst_length")
+assert TRUCK_PARAMETER_NAMES[-len(LINK_PARAMETER_NAMES):] == LINK_PARAMETER_NAMES
+
+
+def truck_parameter_rows(link_rows: bool) -> int:
+    """How many leading TRUCK_PARAMETERS the parameter block of a batch holds: all of them
+    where its rows' links can differ (``link_rows``), else all but the links'."""
+    return len(TRUCK_PARAMETERS) - (0 if link_rows else len(LINK_PARAMETER_NAMES))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,7 +266,9 @@ OBSERVATION_NAMES: tuple[str, ...] = tuple(c.name for c in OBSERVATION_COLUMNS)
 N_OBSERVATION_COLUMNS: int = len(OBSERVATION_COLUMNS)
 
 _FIELDS_OF_SOURCE: dict[str, tuple[str, ...]] = {
-    "measured": MEASURED, "received": RECEIVED, "own": STATE_FIELD_NAMES, "parameter": TRUCK_PARAMETER_NAMES,
+    "measured": MEASURED, "received": RECEIVED, "own": STATE_FIELD_NAMES,
+    # not the links': a batch may hold those once, outside its parameter block (truck_parameter_rows)
+    "parameter": TRUCK_PARAMETER_NAMES[: truck_parameter_rows(False)],
 }
 
 

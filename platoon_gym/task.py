@@ -75,8 +75,10 @@ class PlatoonTask:
         self._ideal_links = all(c.ideal_v2v for c in distinct)
         self.batch = PlatoonBatch(n_platoons, m, config.dt, config.platoon.leader_saturation,
                                   message_depth=1 + max(c.max_delay_steps for c in distinct),
-                                  noisy=any(c.sensor_noise_std.any() for c in distinct), links=not self._ideal_links)
-        self.controlled = np.tile(np.arange(1, 1 + self.n_controlled, dtype=np.int64), (n_platoons, 1))
+                                  noisy=any(c.sensor_noise_std.any() for c in distinct), links=not self._ideal_links,
+                                  link_parameters=_shared_link_parameters(distinct))
+        # the controlled followers' truck indices; int16 holds them all (n_trucks <= 1000)
+        self.controlled = np.tile(np.arange(1, 1 + self.n_controlled, dtype=np.int16), (n_platoons, 1))
         ego = config.control == "ego"
         # every follower's float64 observation, which the baseline followers of ego mode read
         self.follower_obs = np.zeros((n_platoons if ego else 1, m - 1 if ego else 1, N_FEATURES))
@@ -106,6 +108,7 @@ class PlatoonTask:
         self._handles = np.zeros((n_platoons, len(HANDLE_COLUMNS)), dtype=np.int64)  # their platoon_gym.draws handles
         self._has_generator = np.zeros(n_platoons, dtype=bool)
         self._published_links: tuple[np.ndarray, np.ndarray] | None = None
+        self._published_link_parameters: list[np.ndarray] | None = None
         #: a truck row of ideal V2V's info arrays: delivered, at age 0 [s] (never handed out itself)
         self._ideal_truck_row = (np.ones(m, dtype=bool), np.zeros(m))
 
@@ -311,8 +314,8 @@ class PlatoonTask:
         else:
             state, trucks = b.state[:, rows].copy(), b.trucks[:, rows].copy()
         links = self._links(rows, publish)
-        return self._assemble(b.time[rows], state, trucks, b.platoon[kernel.DISTURBANCE, rows].copy(),
-                              self.flags[:, rows].copy(), self.scores[:, rows].copy(), self.controlled[rows, 0] + 1,
+        return self._assemble(b.time[rows], state, self._with_link_parameters(trucks, publish), b.platoon[kernel.DISTURBANCE, rows].copy(),
+                              self.flags[:, rows].copy(), self.scores[:, rows].copy(), self.controlled[rows, 0].astype(np.int64) + 1,
                               links)  # fmt: skip
 
     def info(self, row: int) -> dict[str, Any]:
@@ -321,9 +324,23 @@ class PlatoonTask:
         b = self.batch
         links = self._links(row)
         return self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, b.state[:, row].copy(),
-                              b.trucks[:, row].copy(),
+                              self._with_link_parameters(b.trucks[:, row].copy()),
                               float(b.platoon[kernel.DISTURBANCE, row]), self.flags[:, row].tolist(),
                               self.scores[:, row].tolist(), int(self.controlled[row, 0]) + 1, links)  # fmt: skip
+
+    def _with_link_parameters(self, trucks: np.ndarray, publish: bool = False) -> Sequence[np.ndarray]:
+        """Per parameter an array over the rows of ``trucks`` (rows of the parameter block,
+        (P, ..., n_trucks)): the block's rows, then the links' where the batch holds them
+        once: new arrays, or published, the same read-only broadcasts every step."""
+        held = self.batch.link_parameters
+        if held is None:
+            return trucks
+        shape = trucks.shape[1:]
+        if not publish:
+            return [*trucks, *(np.broadcast_to(row, shape).copy() for row in held)]
+        if self._published_link_parameters is None or self._published_link_parameters[0].shape != shape:
+            self._published_link_parameters = [np.broadcast_to(row, shape) for row in held]
+        return [*trucks, *self._published_link_parameters]
 
     def _links(self, rows: np.ndarray | slice | int, publish: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """(delivered, age [s]) per truck of ``rows``; the leader, which receives nothing,
@@ -361,6 +378,15 @@ class PlatoonTask:
         return info
 
 
+
+
+def _shared_link_parameters(configs: Sequence[TaskConfig]) -> np.ndarray | None:
+    """The links' parameters of every episode of every config, where they have the same
+    (TaskConfig.constant_link_parameters); else None."""
+    first = configs[0].constant_link_parameters
+    if first is None or any(not np.array_equal(c.constant_link_parameters, first) for c in configs[1:]):
+        return None  # (array_equal is False for a None)
+    return first
 
 
 def _read_only(view: np.ndarray) -> np.ndarray:

@@ -310,8 +310,76 @@ def test_a_batch_holds_only_the_memory_rows_its_config_uses_and_steps_as_with_al
         (obs, reward, *_, info), (obs_full, reward_full, *_, info_full) = outs
         np.testing.assert_array_equal(obs, obs_full)
         np.testing.assert_array_equal(reward, reward_full)
-        for key in ("gap", "speed", "acceleration", "v2v_delivered", "v2v_message_age", "tau"):
+        for key in ("gap", "speed", "acceleration", "v2v_delivered", "v2v_message_age", *schema.TRUCK_PARAMETER_NAMES):
             np.testing.assert_array_equal(info[key], info_full[key], err_msg=key)
+
+
+LINK_PARAMETER_CASES = [  # (env kwargs, the links' parameters every row gets, or None: each row holds its own)
+    ({}, [0.0, 0.0, 1.0]),
+    (dict(v2v_burst_length=4.0), [0.0, 0.0, 4.0]),  # ideal (nothing lost) yet not the defaults
+    (dict(v2v_burst_length=[1.0, 2.0, 3.0, 4.0]), None),  # differ between trucks, which the order shuffles
+    (dict(randomize={"tau": (0.2, 1.0), "v2v_burst_length": (1.0, 3.0)}), None),  # drawn
+    (dict(v2v_delay=0.2), None),  # links that delay: the step reads their rows
+]
+
+
+@pytest.mark.parametrize("kwargs,shared", LINK_PARAMETER_CASES)
+def test_a_batch_holds_the_links_parameters_once_where_every_row_gets_the_same(kwargs, shared):
+    """Held once, the links' parameters are not rows of the parameter block (which the
+    infos publish and a reset copies), yet every view of them shows each row's values:
+    the vector env's infos (read-only), the single env's (new arrays) and ``params``."""
+    from platoon_gym.vector_env import PlatoonVectorEnv
+
+    config = {**platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"], "n_trucks": 4, "duration": 2.0, **kwargs}
+    envs = PlatoonVectorEnv(3, **config)
+    batch = envs.task.batch
+    rows = len(schema.TRUCK_PARAMETERS) - (len(schema.LINK_PARAMETER_NAMES) if shared is not None else 0)
+    assert batch.trucks.shape[0] == rows == schema.truck_parameter_rows(shared is None)
+    singles = [PlatoonEnv(**config) for _ in range(3)]
+    _, info = envs.reset(seed=3)
+    infos = [env.reset(seed=3 + k)[1] for k, env in enumerate(singles)]
+    ended = [False] * 3
+    for _ in range(25):  # through autoresets (duration 2 s), which come a step after the end
+        _, _, _, _, info = envs.step(np.zeros(envs.action_space.shape))
+        for k, env in enumerate(singles):
+            if ended[k]:
+                ended[k], infos[k] = False, env.reset()[1]
+            else:
+                _, _, terminated, truncated, infos[k] = env.step(np.zeros(env.action_space.shape))
+                ended[k] = terminated or truncated
+        for name in schema.TRUCK_PARAMETER_NAMES:
+            np.testing.assert_array_equal(info[name], np.stack([single[name] for single in infos]), err_msg=name)
+            assert not info[name].flags.writeable
+            assert all(single[name].flags.writeable for single in infos)
+    for k, name in enumerate(schema.LINK_PARAMETER_NAMES):
+        if shared is not None:
+            np.testing.assert_array_equal(info[name], np.full((3, 4), shared[k]), err_msg=name)
+        np.testing.assert_array_equal(batch.params[1].values[name], info[name][1], err_msg=name)
+        np.testing.assert_array_equal(batch.field(name), info[name], err_msg=name)
+
+
+def test_a_reset_with_other_link_parameters_than_its_batch_holds_raises():
+    """A batch that holds the links' parameters once refuses a row that has others
+    (it would report the held ones in its infos)."""
+    from platoon_gym.batch import PlatoonBatch
+    from platoon_gym.params import realise_rows
+    from platoon_gym.scenarios import make_scenario
+
+    config = PlatoonEnv(**platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"], v2v_burst_length=4.0).config
+    rng = np.random.default_rng(0)
+    realised = realise_rows(config.platoon, [rng])
+    disturbance = make_scenario(config.scenario, config.scenario_params, rng)
+    start = (np.zeros(1), realised, np.full(1, 20.0), disturbance, np.zeros((1, config.platoon.n_trucks)))
+    m, held = config.platoon.n_trucks, np.array([[0.0], [0.0], [1.0]])
+    batch = PlatoonBatch(1, m, config.dt, links=False, link_parameters=np.repeat(held, m, axis=1))
+    with pytest.raises(ValueError, match="other parameters than the link_parameters"):
+        batch.set_rows(*start)
+    batch = PlatoonBatch(1, m, config.dt, links=False, link_parameters=config.constant_link_parameters)
+    batch.set_rows(*start)  # its own
+    with pytest.raises(ValueError, match=r"link_parameters must have shape \(3, 4\)"):
+        PlatoonBatch(1, m, config.dt, links=False, link_parameters=held)
+    with pytest.raises(ValueError, match="holds each row's own"):
+        PlatoonBatch(1, m, config.dt, links=True, link_parameters=config.constant_link_parameters)
 
 
 def test_a_reset_that_needs_memory_rows_its_batch_lacks_raises():
