@@ -233,10 +233,8 @@ class PlatoonEnv(gym.Env):
             raise RuntimeError("call reset() before step(), and again after an episode has ended")
         task = self.task
         task.advance(self._check_action(action)[None])  # raises if not finite
-        reward, flags = float(task.scores[-1, 0]), task.flags[:, 0]
-        terminated, truncated = bool(flags[kernel.TERMINATED]), bool(flags[kernel.TRUNCATED])
+        reward, terminated, truncated, info = task.outcome(0)
         self._needs_reset = terminated or truncated
-        info = task.info(0)
         if self.render_mode == "human":
             self.render()
         return task.last_obs[0], reward, terminated, truncated, info  # last_obs is new every step

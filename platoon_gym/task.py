@@ -49,7 +49,8 @@ class PlatoonTask:
 
     def __getstate__(self) -> dict:
         # a copy holds arrays of its own, and generators at other addresses (read in __setstate__)
-        return {**self.__dict__, "_arguments": (-1, ()), "_obs_pool": BufferPool(), "_published_links": None}
+        return {**self.__dict__, "_arguments": (-1, ()), "_obs_pool": BufferPool(), "_published_links": None,
+                "_published_link_parameters": None, "_row_views": (-1, None, None)}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
@@ -76,7 +77,8 @@ class PlatoonTask:
         self.batch = PlatoonBatch(n_platoons, m, config.dt, config.platoon.leader_saturation,
                                   message_depth=1 + max(c.max_delay_steps for c in distinct),
                                   noisy=any(c.sensor_noise_std.any() for c in distinct), links=not self._ideal_links,
-                                  link_parameters=_shared_link_parameters(distinct))
+                                  # (one platoon saves nothing by holding them once, and its info would copy each)
+                                  link_parameters=_shared_link_parameters(distinct) if n_platoons > 1 else None)
         # the controlled followers' truck indices; int16 holds them all (n_trucks <= 1000)
         self.controlled = np.tile(np.arange(1, 1 + self.n_controlled, dtype=np.int16), (n_platoons, 1))
         ego = config.control == "ego"
@@ -109,6 +111,7 @@ class PlatoonTask:
         self._has_generator = np.zeros(n_platoons, dtype=bool)
         self._published_links: tuple[np.ndarray, np.ndarray] | None = None
         self._published_link_parameters: list[np.ndarray] | None = None
+        self._row_views: tuple = (-1, None, None)  # see outcome()
         #: a truck row of ideal V2V's info arrays: delivered, at age 0 [s] (never handed out itself)
         self._ideal_truck_row = (np.ones(m, dtype=bool), np.zeros(m))
 
@@ -321,12 +324,23 @@ class PlatoonTask:
     def info(self, row: int) -> dict[str, Any]:
         """``info`` of one platoon: per-truck arrays (new every call, as Gymnasium asks:
         its checker refuses two calls' arrays that share memory) and Python scalars."""
+        return self.outcome(row)[3]
+
+    def outcome(self, row: int) -> tuple[float, bool, bool, dict[str, Any]]:
+        """(reward, terminated, truncated, :meth:`info`) of one platoon's last step, as Python
+        scalars: what the single env returns."""
         b = self.batch
-        links = self._links(row)
-        return self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, b.state[:, row].copy(),
-                              self._with_link_parameters(b.trucks[:, row].copy()),
-                              float(b.platoon[kernel.DISTURBANCE, row]), self.flags[:, row].tolist(),
-                              self.scores[:, row].tolist(), int(self.controlled[row, 0]) + 1, links)  # fmt: skip
+        views = self._row_views
+        if views[0] != row or views[1] is not b.state or views[2] is not b.trucks:
+            # views of the blocks the single env reads every step (they are replaced only
+            # where published, or reset while published): making them took 1 us of its step
+            views = self._row_views = (row, b.state, b.trucks, b.state[:, row], b.trucks[:, row], self.flags[:, row],
+                                       self.scores[:, row])  # fmt: skip
+        flags, scores = views[5].tolist(), views[6].tolist()
+        info = self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, views[3].copy(),
+                              self._with_link_parameters(views[4].copy()), float(b.platoon[kernel.DISTURBANCE, row]),
+                              flags, scores, int(self.controlled[row, 0]) + 1, self._links(row))  # fmt: skip
+        return scores[-1], flags[kernel.TERMINATED], flags[kernel.TRUNCATED], info
 
     def _with_link_parameters(self, trucks: np.ndarray, publish: bool = False) -> Sequence[np.ndarray]:
         """Per parameter an array over the rows of ``trucks`` (rows of the parameter block,
@@ -336,8 +350,10 @@ class PlatoonTask:
         if held is None:
             return trucks
         shape = trucks.shape[1:]
+        if len(shape) == 1:  # one platoon of a batch
+            return [*trucks, *(row.copy() for row in held)]
         if not publish:
-            return [*trucks, *(np.broadcast_to(row, shape).copy() for row in held)]
+            return [*trucks, *(np.repeat(row[None], shape[0], axis=0) for row in held)]
         if self._published_link_parameters is None or self._published_link_parameters[0].shape != shape:
             self._published_link_parameters = [np.broadcast_to(row, shape) for row in held]
         return [*trucks, *self._published_link_parameters]

@@ -10,7 +10,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
+from gymnasium.utils.env_checker import check_env, data_equivalence
 
 import platoon_gym
 from platoon_gym.observation import N_FEATURES
@@ -94,6 +94,7 @@ def test_pickle_round_trip_continues_identically(env_id):
         a, b = env.step(action), clone.step(action)
         np.testing.assert_array_equal(a[0], b[0])
         assert a[1] == b[1]
+        assert data_equivalence(a[4], b[4], exact=True)  # a copy must read its own blocks, not stale views
 
 
 def test_every_parameter_overridable_through_make():
