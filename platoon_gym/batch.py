@@ -114,7 +114,6 @@ class PlatoonBatch:
         #: counts the replacements of every block but ``state`` (whose users hold on to them)
         self.layout_version = 0
         self._disturbance: list[Disturbance | None] = [None] * n_platoons  # each row's, as compiled into its tables
-        self._disturbance_id = np.zeros(n_platoons, dtype=np.int64)  # and their id()s, 0 for none
         self._first_switch = np.zeros(n_platoons, dtype=np.int64)
         self.memory[kernel.ONE_MINUS_E] = dynamics.one_minus_decay(self.trucks[kernel.TAU], self.dt)
         self.params = ParamsView(self)
@@ -196,11 +195,11 @@ class PlatoonBatch:
                           disturbances: Disturbance | Sequence[Disturbance]) -> None:  # fmt: skip
         """Each row's disturbance table and switching instants (kept when a row gets the
         disturbance it already holds), and its first instant after t = 0."""
-        if isinstance(disturbances, Disturbance):  # one for every row: find the rows without it at once
-            stale = rows[self._disturbance_id[index] != id(disturbances)]
-            fresh = [(row, disturbances) for row in stale.tolist()]
+        held = self._disturbance
+        if isinstance(disturbances, Disturbance):  # one for every row
+            fresh = [(row, disturbances) for row in rows.tolist() if held[row] is not disturbances]
         else:
-            fresh = [(row, d) for row, d in zip(rows.tolist(), disturbances) if self._disturbance[row] is not d]
+            fresh = [(row, d) for row, d in zip(rows.tolist(), disturbances) if held[row] is not d]
         if fresh:
             width = max(d.table[0].shape[1] for _, d in fresh)
             if width > self.w_table.shape[2]:
@@ -223,8 +222,7 @@ class PlatoonBatch:
                 self.switch_times[row, : times.size] = times
                 self.switch_times[row, times.size:] = np.inf
                 self._first_switch[row] = int(np.count_nonzero(times <= eps))  # instants at t = 0 are behind
-                self._disturbance[row] = d  # referenced, so that its id stays its own
-                self._disturbance_id[row] = id(d)
+                held[row] = d
         self.counters[kernel.SWITCH_NEXT, index] = self._first_switch[index]
 
     # --- views -------------------------------------------------------------------------------
@@ -250,11 +248,6 @@ class PlatoonBatch:
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_published": {"state": False, "trucks": False}}  # a copy holds its own arrays
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        # a copy's disturbances live at other addresses
-        self._disturbance_id = np.array([0 if d is None else id(d) for d in self._disturbance], dtype=np.int64)
 
 
 class ParamsView:

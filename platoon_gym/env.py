@@ -8,7 +8,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from platoon_gym import kernel
 from platoon_gym import observation as obs_layout
 from platoon_gym.config import TASK_DEFAULTS, TaskConfig, make_task_config
 from platoon_gym.params import PerTruck, PlatoonConfig

@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import numbers
 import reprlib
-from typing import Any, Mapping, Sequence, Union
+from typing import Any, Mapping, NamedTuple, Sequence, Union
 
 import numpy as np
 
@@ -248,9 +248,9 @@ class PlatoonConfig:
                              leader_saturation=self.leader_saturation, permutation=r.permutation[0])
 
 
-@dataclasses.dataclass(frozen=True)
-class RealisedRows:
-    """The per-truck parameters of a batch of episodes of one config."""
+class RealisedRows(NamedTuple):
+    """The per-truck parameters of a batch of episodes of one config (a NamedTuple: every
+    reset builds one, and a frozen dataclass took three times as long)."""
 
     values: np.ndarray  # (len(TRUCK_PARAMETERS), n, m), rows in schema order
     permutation: np.ndarray  # (n, m)
@@ -282,8 +282,7 @@ def realise_rows(config: PlatoonConfig, rngs: Sequence[np.random.Generator] | No
 def _realise(config: PlatoonConfig, handles: np.ndarray) -> RealisedRows:
     fixed, *plan = config._draw_plan  # type: ignore[attr-defined]
     n = handles.shape[0]
-    values = np.empty((fixed.shape[0], n, fixed.shape[2]))
-    values[:] = fixed
+    values = fixed.repeat(n, axis=1)  # the drawn rows are overwritten
     permutation = np.empty((n, fixed.shape[2]), dtype=np.int64)
     gains = _draw_and_order(handles, values, permutation, *plan)
     return RealisedRows(values=values, permutation=permutation, gains=gains)
