@@ -336,6 +336,7 @@ def test_a_batch_holds_the_links_parameters_once_where_every_row_gets_the_same(k
     rows = len(schema.TRUCK_PARAMETERS) - (len(schema.LINK_PARAMETER_NAMES) if shared is not None else 0)
     assert batch.trucks.shape[0] == rows == schema.truck_parameter_rows(shared is None)
     singles = [PlatoonEnv(**config) for _ in range(3)]
+    assert singles[0].task.batch.link_parameters is None  # one platoon saves nothing by holding them once
     _, info = envs.reset(seed=3)
     infos = [env.reset(seed=3 + k)[1] for k, env in enumerate(singles)]
     ended = [False] * 3
