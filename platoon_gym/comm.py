@@ -121,19 +121,35 @@ def link_transitions(rate, burst, model):
 
 
 @inline
-def next_word(streams, b):
-    """The next 64-bit word (uint64) of row b's splitmix64 stream (its state in ``streams[b]``, int64 bits)."""
-    state = np.uint64(streams[b]) + _GOLDEN
-    streams[b] = np.int64(state)
+def _splitmix(state):
+    """(the next 64-bit word, the advanced state) of a splitmix64 stream, both uint64."""
+    state = state + _GOLDEN
     z = (state ^ (state >> _S30)) * _MIX1
     z = (z ^ (z >> _S27)) * _MIX2
-    return z ^ (z >> _S31)
+    return z ^ (z >> _S31), state
+
+
+@inline
+def _uniform(state):
+    """(a float64 in [0, 1): the top 53 bits of the next word, the advanced state)."""
+    word, state = _splitmix(state)
+    return np.float64(word >> _S11) * (1.0 / 9007199254740992.0), state
+
+
+@inline
+def next_word(streams, b):
+    """The next 64-bit word (uint64) of row b's splitmix64 stream (its state in ``streams[b]``, int64 bits)."""
+    word, state = _splitmix(np.uint64(streams[b]))
+    streams[b] = np.int64(state)
+    return word
 
 
 @inline
 def next_uniform(streams, b):
     """A float64 in [0, 1) from row b's stream: the top 53 bits of its next word."""
-    return np.float64(next_word(streams, b) >> _S11) * (1.0 / 9007199254740992.0)
+    u, state = _uniform(np.uint64(streams[b]))
+    streams[b] = np.int64(state)
+    return u
 
 
 # Standard normals: the ziggurat of Marsaglia and Tsang (2000), 256 layers of equal area V over
@@ -168,22 +184,35 @@ _LAYER_MASK, _SIGN_SHIFT, _POSITION_SHIFT = np.uint64(0xFF), np.uint64(8), np.ui
 @inline
 def standard_normal(streams, b):
     """A standard normal from row b's stream (see the comment above)."""
+    value, state = _standard_normal(np.uint64(streams[b]))
+    streams[b] = np.int64(state)
+    return value
+
+
+@inline
+def _standard_normal(state):
+    """(a standard normal, the advanced state) of a stream's state (uint64). Several draws
+    in a row keep the state in a register: through ``streams``, each draw stored and
+    reloaded it, which the compiler cannot skip (the step's other writes might alias it)."""
     while True:
-        word = next_word(streams, b)
+        word, state = _splitmix(state)
         layer = int(word & _LAYER_MASK)
         negative = ((word >> _SIGN_SHIFT) & np.uint64(1)) == np.uint64(1)
         x = np.float64(word >> _POSITION_SHIFT) * ZIGGURAT_SCALE[layer]
         if x < ZIGGURAT_INNER[layer]:
-            return -x if negative else x
+            return (-x if negative else x), state
         if layer == 0:
             while True:  # 1 - u is in (0, 1]: the logs are finite
-                dx = -math.log(1.0 - next_uniform(streams, b)) / _ZIGGURAT_R
-                dy = -math.log(1.0 - next_uniform(streams, b))
+                u, state = _uniform(state)
+                dx = -math.log(1.0 - u) / _ZIGGURAT_R
+                u, state = _uniform(state)
+                dy = -math.log(1.0 - u)
                 if dy + dy > dx * dx:
-                    return -(_ZIGGURAT_R + dx) if negative else _ZIGGURAT_R + dx
+                    return (-(_ZIGGURAT_R + dx) if negative else _ZIGGURAT_R + dx), state
         low = ZIGGURAT_BOTTOM[layer]
-        if low + next_uniform(streams, b) * (ZIGGURAT_TOP[layer] - low) < math.exp(-0.5 * x * x):
-            return -x if negative else x
+        u, state = _uniform(state)
+        if low + u * (ZIGGURAT_TOP[layer] - low) < math.exp(-0.5 * x * x):
+            return (-x if negative else x), state
 
 
 # --- reset, broadcast, delivery -----------------------------------------------------------------
@@ -239,8 +268,10 @@ def relays(state, memory, messages, trucks, platoon, streams, draws, ideal, b, k
     step touches per truck)."""
     if ideal:
         if draws and is_noisy(platoon, b):
+            stream = np.uint64(streams[b])  # kept in a register over the row's trucks
             for i in range(1, memory.shape[2]):
-                _draw_noise(memory, platoon, streams, b, i)
+                stream = _draw_noise(memory, platoon, stream, b, i)
+            streams[b] = np.int64(stream)
     else:
         broadcast(state, platoon, messages, b, k)
         deliver(messages, memory, trucks, platoon, streams, draws, b, k, first)
@@ -265,11 +296,12 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
     depth = messages.shape[0]
     now = k % depth  # once per row, not per truck
     noisy = draws and is_noisy(platoon, b)
+    stream = np.uint64(streams[b])  # the row's stream state, kept in a register over its trucks
     for i in range(1, memory.shape[2]):
         lost = False
         if draws and trucks[_LOSS, b, i] > 0.0:
             fail, recover = memory[_GOOD_TO_BAD, b, i], memory[_BAD_TO_GOOD, b, i]
-            u = next_uniform(streams, b)
+            u, stream = _uniform(stream)
             if first:  # stationary: bad with probability fail / (fail + recover) = the loss rate
                 bad = u < fail / (fail + recover)
             elif memory[_LINK_BAD, b, i] > 0.0:
@@ -288,14 +320,18 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
         else:
             memory[_HELD_AGE, b, i] += 1.0
         if noisy:
-            _draw_noise(memory, platoon, streams, b, i)
+            stream = _draw_noise(memory, platoon, stream, b, i)
+    streams[b] = np.int64(stream)
 
 
 @inline
-def _draw_noise(memory, platoon, streams, b, i):
-    """This instant's sensor errors of follower i of row b."""
+def _draw_noise(memory, platoon, stream, b, i):
+    """This instant's sensor errors of follower i of row b, drawn from the row's stream
+    state ``stream`` (uint64); returns the advanced state."""
     for q in range(len(_NOISE)):
-        memory[_NOISE[q], b, i] = platoon[_NOISE_STD[q], b] * standard_normal(streams, b)
+        value, stream = _standard_normal(stream)
+        memory[_NOISE[q], b, i] = platoon[_NOISE_STD[q], b] * value
+    return stream
 
 
 @inline
