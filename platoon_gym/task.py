@@ -81,7 +81,7 @@ class PlatoonTask:
                                   link_parameters=_shared_link_parameters(distinct) if n_platoons > 1 else None)
         # the controlled followers' truck indices; int16 holds them all (n_trucks <= 1000)
         self.controlled = np.tile(np.arange(1, 1 + self.n_controlled, dtype=np.int16), (n_platoons, 1))
-        ego = config.control == "ego"
+        ego = self._ego = config.control == "ego"
         # every follower's float64 observation, which the baseline followers of ego mode read
         self.follower_obs = np.zeros((n_platoons if ego else 1, m - 1 if ego else 1, N_FEATURES))
         self.last_obs = np.zeros((n_platoons, self.n_controlled, N_FEATURES), dtype=np.float32)
@@ -337,9 +337,12 @@ class PlatoonTask:
             views = self._row_views = (row, b.state, b.trucks, b.state[:, row], b.trucks[:, row], self.flags[:, row],
                                        self.scores[:, row])  # fmt: skip
         flags, scores = views[5].tolist(), views[6].tolist()
-        info = self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, views[3].copy(),
-                              self._with_link_parameters(views[4].copy()), float(b.platoon[kernel.DISTURBANCE, row]),
-                              flags, scores, int(self.controlled[row, 0]) + 1, self._links(row))  # fmt: skip
+        trucks = views[4].copy()
+        if b.link_parameters is not None:
+            trucks = self._with_link_parameters(trucks)
+        info = self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, views[3].copy(), trucks,
+                              float(b.platoon[kernel.DISTURBANCE, row]), flags, scores,
+                              int(self.controlled[row, 0]) + 1 if self._ego else None, self._links(row))  # fmt: skip
         return scores[-1], flags[kernel.TERMINATED], flags[kernel.TRUNCATED], info
 
     def _with_link_parameters(self, trucks: np.ndarray, publish: bool = False) -> Sequence[np.ndarray]:
@@ -389,7 +392,7 @@ class PlatoonTask:
         # per truck: whether this instant's message from the truck ahead arrived (the leader's:
         # True, it receives none), and the age [s] of the one it holds (platoon_gym.comm)
         info["v2v_delivered"], info["v2v_message_age"] = links
-        if self.config.control == "ego":
+        if self._ego:
             info["ego"] = ego  # 1-based truck number
         return info
 
