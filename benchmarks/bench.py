@@ -42,6 +42,12 @@ DEGRADED_V2V = dict(v2v_delay=0.2, v2v_loss=0.3, v2v_loss_model="gilbert_elliott
                     sensor_noise={"gap": 0.05, "relative_speed": 0.05, "speed": 0.05, "acceleration": 0.05})
 
 
+#: Steps run before a rate is timed: enough for an episode to end and reset, so that a first run
+#: with a cold kernel cache does not time the compilation of the reset path (a vector env's
+#: warm-up stops at its first autoreset, after at least 3 steps)
+WARM_UP_STEPS = 300
+
+
 def median(fn: Callable[[], float], repeats: int) -> float:
     return statistics.median(fn() for _ in range(repeats))
 
@@ -59,6 +65,10 @@ def single_env_rate(make: Callable[[], gym.Env], steps: int, policy: Any = None)
     obs, _ = env.reset(seed=0)
     env.action_space.seed(0)
     actions = random_actions(env.action_space, np.random.default_rng(0))
+    for k in range(WARM_UP_STEPS):  # out of the timing: the first step and reset compile (with a cold cache)
+        obs, _, terminated, truncated, _ = env.step(actions[k % 64] if policy is None else policy.predict(obs)[0])
+        if terminated or truncated:
+            obs, _ = env.reset()
     resets = 0
     start = time.perf_counter()
     for k in range(steps):
@@ -76,8 +86,12 @@ def vector_rate(make: Callable[[], Any], steps: int, per_step: int, policy: Any 
     envs = make()
     obs, _ = envs.reset(seed=0)
     actions = random_actions(envs.action_space, np.random.default_rng(0), 8)
-    for k in range(3):  # warm up
-        obs, *_ = envs.step(actions[k])
+    ended = False
+    for k in range(WARM_UP_STEPS):  # warm up until an autoreset has run, whose code compiles on first use
+        obs, _, terminated, truncated, _ = envs.step(actions[k % 8] if policy is None else policy.predict(obs)[0])
+        if k >= 2 and ended:
+            break
+        ended = ended or bool(np.any(terminated | truncated))
     ends = 0
     start = time.perf_counter()
     for k in range(steps):

@@ -76,8 +76,8 @@ class PlatoonBatch:
         lose messages (``message_depth`` messages deep); without them the batch holds none of
         their memory rows, and a reset of a row that needs them raises ValueError.
         ``link_parameters``: (LINK_PARAMETER_NAMES, n_trucks), the links' parameters of
-        every row (for ideal links only; a row reset with others keeps these); None: each
-        row's own, in the parameter block."""
+        every row (for ideal links only; a reset of a row with other values raises
+        ValueError); None: each row's own, in the parameter block."""
         shape = (n_platoons, n_trucks)
         self.n_platoons, self.n_trucks, self.dt = n_platoons, n_trucks, float(dt)
         self.leader_saturation = leader_saturation

@@ -317,8 +317,9 @@ class PlatoonTask:
         else:
             state, trucks = b.state[:, rows].copy(), b.trucks[:, rows].copy()
         links = self._links(rows, publish)
-        return self._assemble(b.time[rows], state, self._with_link_parameters(trucks, publish), b.platoon[kernel.DISTURBANCE, rows].copy(),
-                              self.flags[:, rows].copy(), self.scores[:, rows].copy(), self.controlled[rows, 0].astype(np.int64) + 1,
+        return self._assemble(b.time[rows], state, self._with_link_parameters(trucks, publish),
+                              b.platoon[kernel.DISTURBANCE, rows].copy(), self.flags[:, rows].copy(),
+                              self.scores[:, rows].copy(), self.controlled[rows, 0].astype(np.int64) + 1,
                               links)  # fmt: skip
 
     def info(self, row: int) -> dict[str, Any]:
