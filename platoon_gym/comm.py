@@ -44,8 +44,10 @@ Randomness. Lost messages and noise come from a per-episode stream seeded at
 reset from the env's generator (one 64-bit draw, after every other draw of the
 reset, only when the config can lose messages or add noise), so ideal
 communication draws nothing and leaves every trajectory as it was. The stream
-is splitmix64 (:func:`next_word`, :func:`next_uniform`), its normals from a
-ziggurat (:func:`standard_normal`), all inlined in the compiled step.
+is splitmix64 (:func:`next_uniform`), its normals from a ziggurat
+(:func:`standard_normal`), all inlined in the compiled step; a row's stream state
+is ``counters[STREAM]`` (int64 bits), which a loop over the row's trucks keeps in
+a local.
 """
 
 from __future__ import annotations
@@ -122,7 +124,8 @@ def link_transitions(rate, burst, model):
 
 @inline
 def _splitmix(state):
-    """(the next 64-bit word, the advanced state) of a splitmix64 stream, both uint64."""
+    """(the next 64-bit word, the advanced state) of a splitmix64 stream, both uint64
+    (a row's state is ``streams[b]``, as int64 bits)."""
     state = state + _GOLDEN
     z = (state ^ (state >> _S30)) * _MIX1
     z = (z ^ (z >> _S27)) * _MIX2
@@ -134,14 +137,6 @@ def _uniform(state):
     """(a float64 in [0, 1): the top 53 bits of the next word, the advanced state)."""
     word, state = _splitmix(state)
     return np.float64(word >> _S11) * (1.0 / 9007199254740992.0), state
-
-
-@inline
-def next_word(streams, b):
-    """The next 64-bit word (uint64) of row b's splitmix64 stream (its state in ``streams[b]``, int64 bits)."""
-    word, state = _splitmix(np.uint64(streams[b]))
-    streams[b] = np.int64(state)
-    return word
 
 
 @inline
