@@ -44,10 +44,10 @@ Randomness. Lost messages and noise come from a per-episode stream seeded at
 reset from the env's generator (one 64-bit draw, after every other draw of the
 reset, only when the config can lose messages or add noise), so ideal
 communication draws nothing and leaves every trajectory as it was. The stream
-is splitmix64 (:func:`next_uniform`), its normals from a ziggurat
-(:func:`standard_normal`), all inlined in the compiled step; a row's stream state
-is ``counters[STREAM]`` (int64 bits), which a loop over the row's trucks keeps in
-a local.
+is splitmix64 (:func:`uniform`), its normals from a ziggurat
+(:func:`standard_normal`), all inlined in the compiled step. Both take a stream's
+state and return it advanced: a row's state is ``counters[STREAM]`` (int64 bits),
+which a loop over the row's trucks reads once and stores once.
 """
 
 from __future__ import annotations
@@ -124,8 +124,7 @@ def link_transitions(rate, burst, model):
 
 @inline
 def _splitmix(state):
-    """(the next 64-bit word, the advanced state) of a splitmix64 stream, both uint64
-    (a row's state is ``streams[b]``, as int64 bits)."""
+    """(the next 64-bit word, the advanced state) of a splitmix64 stream, both uint64."""
     state = state + _GOLDEN
     z = (state ^ (state >> _S30)) * _MIX1
     z = (z ^ (z >> _S27)) * _MIX2
@@ -133,18 +132,10 @@ def _splitmix(state):
 
 
 @inline
-def _uniform(state):
+def uniform(state):
     """(a float64 in [0, 1): the top 53 bits of the next word, the advanced state)."""
     word, state = _splitmix(state)
     return np.float64(word >> _S11) * (1.0 / 9007199254740992.0), state
-
-
-@inline
-def next_uniform(streams, b):
-    """A float64 in [0, 1) from row b's stream: the top 53 bits of its next word."""
-    u, state = _uniform(np.uint64(streams[b]))
-    streams[b] = np.int64(state)
-    return u
 
 
 # Standard normals: the ziggurat of Marsaglia and Tsang (2000), 256 layers of equal area V over
@@ -177,18 +168,11 @@ _LAYER_MASK, _SIGN_SHIFT, _POSITION_SHIFT = np.uint64(0xFF), np.uint64(8), np.ui
 
 
 @inline
-def standard_normal(streams, b):
-    """A standard normal from row b's stream (see the comment above)."""
-    value, state = _standard_normal(np.uint64(streams[b]))
-    streams[b] = np.int64(state)
-    return value
-
-
-@inline
-def _standard_normal(state):
-    """(a standard normal, the advanced state) of a stream's state (uint64). Several draws
-    in a row keep the state in a register: through ``streams``, each draw stored and
-    reloaded it, which the compiler cannot skip (the step's other writes might alias it)."""
+def standard_normal(state):
+    """(a standard normal, the advanced state) of a stream's state (uint64; see the comment
+    above). Taking the state, not ``streams[b]``, lets several draws in a row keep it in a
+    register: through ``streams``, each draw stored and reloaded it, which the compiler
+    cannot skip (the step's other writes might alias it)."""
     while True:
         word, state = _splitmix(state)
         layer = int(word & _LAYER_MASK)
@@ -198,14 +182,14 @@ def _standard_normal(state):
             return (-x if negative else x), state
         if layer == 0:
             while True:  # 1 - u is in (0, 1]: the logs are finite
-                u, state = _uniform(state)
+                u, state = uniform(state)
                 dx = -math.log(1.0 - u) / _ZIGGURAT_R
-                u, state = _uniform(state)
+                u, state = uniform(state)
                 dy = -math.log(1.0 - u)
                 if dy + dy > dx * dx:
                     return (-(_ZIGGURAT_R + dx) if negative else _ZIGGURAT_R + dx), state
         low = ZIGGURAT_BOTTOM[layer]
-        u, state = _uniform(state)
+        u, state = uniform(state)
         if low + u * (ZIGGURAT_TOP[layer] - low) < math.exp(-0.5 * x * x):
             return (-x if negative else x), state
 
@@ -296,7 +280,7 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
         lost = False
         if draws and trucks[_LOSS, b, i] > 0.0:
             fail, recover = memory[_GOOD_TO_BAD, b, i], memory[_BAD_TO_GOOD, b, i]
-            u, stream = _uniform(stream)
+            u, stream = uniform(stream)
             if first:  # stationary: bad with probability fail / (fail + recover) = the loss rate
                 bad = u < fail / (fail + recover)
             elif memory[_LINK_BAD, b, i] > 0.0:
@@ -324,7 +308,7 @@ def _draw_noise(memory, platoon, stream, b, i):
     """This instant's sensor errors of follower i of row b, drawn from the row's stream
     state ``stream`` (uint64); returns the advanced state."""
     for q in range(len(_NOISE)):
-        value, stream = _standard_normal(stream)
+        value, stream = standard_normal(stream)
         memory[_NOISE[q], b, i] = platoon[_NOISE_STD[q], b] * value
     return stream
 

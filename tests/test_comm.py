@@ -250,16 +250,17 @@ def test_the_ziggurat_draws_standard_normals():
 
     @numba.njit
     def draw(n, seed):
-        streams, out = np.array([seed], dtype=np.int64), np.empty(n)
+        state, out = np.uint64(np.array([seed], dtype=np.int64)[0]), np.empty(n)  # as the step reads a row's
         for k in range(n):
-            out[k] = comm.standard_normal(streams, 0)
+            out[k], state = comm.standard_normal(state)
         return out
 
     @numba.njit
     def tail_excess(n, seed):
-        streams, out = np.array([seed], dtype=np.int64), []
+        state, out = np.uint64(np.array([seed], dtype=np.int64)[0]), []
         for _ in range(n):
-            x = abs(comm.standard_normal(streams, 0))
+            x, state = comm.standard_normal(state)
+            x = abs(x)
             if x > comm._ZIGGURAT_R:
                 out.append(x - comm._ZIGGURAT_R)
         return np.array(out)
@@ -307,9 +308,11 @@ def test_the_stream_is_splitmix64():
     """The compiled stream against the published algorithm, written out in Python integers."""
 
     @numba.njit
-    def draws(state, n):
-        streams = np.array([state], dtype=np.int64)
-        return np.array([comm.next_uniform(streams, 0) for _ in range(n)])
+    def draws(seed, n):
+        state, out = np.uint64(np.array([seed], dtype=np.int64)[0]), np.empty(n)  # as the step reads a row's
+        for k in range(n):
+            out[k], state = comm.uniform(state)
+        return out
 
     def reference(seed, n):
         s, out = seed % 2**64, []
