@@ -21,7 +21,7 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 #: Every module whose functions the compiled step inlines, and the compiled modules that inline
 #: them too (safety_filter.py predicts with dynamics.py's step).
 COMPILED_MODULES = ("schema.py", "leader.py", "draws.py", "params.py", "actions.py", "dynamics.py", "scenarios.py", "comm.py",
-                    "energy.py", "rewards.py", "kernel.py", "safety_filter.py", "_jit.py")
+                    "energy.py", "rewards.py", "kernel.py", "reset_kernel.py", "safety_filter.py", "_jit.py")
 _SOURCES = tuple(os.path.join(_HERE, name) for name in COMPILED_MODULES)
 
 
@@ -65,7 +65,7 @@ def parallel_jit(func: FunctionType) -> numba.core.registry.CPUDispatcher:
     """A compiled function whose ``prange`` loops run on numba's threads (NUMBA_NUM_THREADS).
 
     numba names a cache entry after the function's qualified name and keys it by the
-    signature, not by ``parallel``: a function compiled both ways (kernel.start_rows)
+    signature, not by ``parallel``: a function compiled both ways (reset_kernel.start_rows)
     would load whichever compilation was cached first for both. The threaded one is
     compiled from a copy of the function named apart."""
     copy = FunctionType(func.__code__, func.__globals__, func.__name__, func.__defaults__, func.__closure__)

@@ -44,7 +44,7 @@ from typing import Sequence
 
 import numpy as np
 
-from platoon_gym import dynamics, kernel
+from platoon_gym import dynamics, kernel, reset_kernel
 from platoon_gym.buffers import BufferPool, RowTrackedCopies
 from platoon_gym.leader import LeaderGains
 from platoon_gym.params import PlatoonParams, RealisedRows
@@ -54,6 +54,7 @@ from platoon_gym.schema import (LINK_PARAMETER_NAMES, NOISY_MEASUREMENTS, PLATOO
 
 
 _NO_NOISE = np.zeros(len(NOISY_MEASUREMENTS))  # writable: numba compiles read-only arguments anew
+_NO_STREAMS = np.zeros(0, dtype=np.int64)  # the rows draw nothing while stepping
 
 
 def row_index(rows: np.ndarray) -> np.ndarray | slice:
@@ -176,25 +177,28 @@ class PlatoonBatch:
         (schema.NOISY_MEASUREMENTS) for all of them, and each row's random stream
         (int64 seeds; None: the rows draw nothing while stepping)."""
         rows = np.asarray(rows, dtype=np.int64)
-        state, trucks = self._writable("state"), self._writable("trucks")
         noise = _NO_NOISE if noise_std is None else np.asarray(noise_std, dtype=np.float64)
-        start = kernel.start_rows_parallel if rows.size >= kernel.PARALLEL_RESETS else kernel.start_rows
-        start(rows, realised.values, realised.gains, v_ref, initial_spacing_error, int(loss_model), noise, state,
-              self.memory, self.messages, trucks, self.platoon, self.counters, self.leader, self.dt,
-              self._link_argument)  # fmt: skip
-        self._trucks_copies.written(self._trucks_generation, rows)
-        index = row_index(rows)
-        self.counters[kernel.DRAWS, index] = streams is not None
-        if streams is not None:
-            self.counters[kernel.STREAM, index] = streams
-        self.permutation[index] = realised.permutation
-        self.has_params[index] = True
-        self._set_disturbances(rows, index, disturbances)
+        threads = rows.size >= reset_kernel.PARALLEL_RESETS
+        start = reset_kernel.start_rows_parallel if threads else reset_kernel.start_rows
+        start(rows, realised.values, realised.gains, realised.permutation, v_ref, initial_spacing_error,
+              int(loss_model), noise, _NO_STREAMS if streams is None else streams,
+              *self.begin_reset(rows, disturbances))  # fmt: skip
 
-    def _set_disturbances(self, rows: np.ndarray, index: np.ndarray | slice,
-                          disturbances: Disturbance | Sequence[Disturbance]) -> None:  # fmt: skip
+    def begin_reset(self, rows: np.ndarray, disturbances: Disturbance | Sequence[Disturbance]) -> tuple:
+        """Make ready a reset of ``rows`` (int64): the state and parameter blocks it writes
+        (copies of the published ones), the rows' disturbance tables. Returns the batch's
+        arguments of ``platoon_gym.reset_kernel.start_rows`` (its last ones, from ``state``),
+        which starts the rows."""
+        state, trucks = self._writable("state"), self._writable("trucks")
+        self._trucks_copies.written(self._trucks_generation, rows)
+        self._set_disturbances(rows, disturbances)
+        return (state, self.memory, self.messages, trucks, self.platoon, self.counters, self.leader, self.permutation,
+                self.has_params, self._first_switch, self.dt, self._link_argument)
+
+    def _set_disturbances(self, rows: np.ndarray, disturbances: Disturbance | Sequence[Disturbance]) -> None:
         """Each row's disturbance table and switching instants (kept when a row gets the
-        disturbance it already holds), and its first instant after t = 0."""
+        disturbance it already holds), and its first instant after t = 0 (where the start
+        puts the row's switching pointer)."""
         held = self._disturbance
         if isinstance(disturbances, Disturbance):  # one for every row
             fresh = [(row, disturbances) for row in rows.tolist() if held[row] is not disturbances]
@@ -223,7 +227,6 @@ class PlatoonBatch:
                 self.switch_times[row, times.size:] = np.inf
                 self._first_switch[row] = int(np.count_nonzero(times <= eps))  # instants at t = 0 are behind
                 held[row] = d
-        self.counters[kernel.SWITCH_NEXT, index] = self._first_switch[index]
 
     # --- views -------------------------------------------------------------------------------
 

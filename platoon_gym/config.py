@@ -83,6 +83,12 @@ class TaskConfig:
         return self.platoon.extremes("v2v_loss")[1] > 0 or any(v > 0 for v in self.sensor_noise.values())
 
     @functools.cached_property
+    def draws_only_compiled(self) -> bool:
+        """Whether a reset draws nothing in Python but its scenario's numbers: no random
+        ego, no initial spacing errors (platoon_gym.reset_kernel)."""
+        return not (self.control == "ego" and self.ego == "random") and self.initial_spacing_error_std == 0
+
+    @functools.cached_property
     def ideal_v2v(self) -> bool:
         """Whether every link delivers every message at once (no delay, no loss)."""
         return self.max_delay_steps == 0 and self.platoon.extremes("v2v_loss")[1] == 0

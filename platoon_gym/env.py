@@ -223,7 +223,7 @@ class PlatoonEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self._needs_reset = True  # until this reset has succeeded
-        self.task.reset_rows([0], [self.np_random], [options])
+        self.task.reset_rows(_ONE_ROW, [self.np_random], None if options is None else [options])
         self._needs_reset = False
         return self.task.last_obs[0], self.task.info(0)
 
@@ -270,6 +270,9 @@ class PlatoonEnv(gym.Env):
             self._renderer.close()
             self._renderer = None
 
+
+#: the rows a single env resets: its task's one platoon (an array: reset_rows takes one as it is)
+_ONE_ROW = np.zeros(1, dtype=np.intp)
 
 PlatoonEnv.__doc__ = (PlatoonEnv.__doc__ or "").replace(
     "{observation_table}", "\n".join("    " + line for line in obs_layout.markdown_table().splitlines())

@@ -280,8 +280,8 @@ _observe_followers = inline(_observe_followers)  # noqa: F821
 
 
 @inline
-def _observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
-             write_follower_obs, dt, first):  # fmt: skip
+def observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
+            write_follower_obs, dt, first):  # fmt: skip
     """Messages, sensor readings and observation of each row in ``rows`` (``first``: just reset)."""
     streams = counters[STREAM]  # a view, made once: views made per row (this and controlled[b]) cost 7 % of the step
     for b in rows:
@@ -315,8 +315,8 @@ def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, use_ba
              commands, dt, mode, in_place)  # fmt: skip
     _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_steps, dt, bound, scores, flags,
              agent_terms, write_agent_terms, sums)  # fmt: skip
-    _observe(range(lo, hi), state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs, use_base,
-             dt, False)  # fmt: skip
+    observe(range(lo, hi), state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs, use_base,
+            dt, False)  # fmt: skip
 
 
 # One chunk's code, compiled twice: inlined into the one-thread step (a compiled call with
@@ -375,80 +375,3 @@ def step_parallel(actions, base_actions, previous, state, in_place, obs, use_bas
 
 #: Rows from which :func:`step_parallel` is faster than :func:`step` (threads cost ~20 us to start).
 PARALLEL_ROWS = 512
-
-
-@jit
-def observe_rows(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
-                 write_follower_obs, dt):  # fmt: skip
-    """The messages, sensor readings and observation of the listed rows (after a reset, and
-    after their streams are seeded)."""
-    _observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
-             write_follower_obs, dt, True)  # fmt: skip
-
-
-def _start_rows(rows, values, gains, v_ref, errors, loss_model, noise_std, state, memory, messages, trucks, platoon,
-                counters, leader, dt, link_parameters):  # fmt: skip
-    """Put ``rows`` at equilibrium at V0: per-truck parameters ``values`` (len(TRUCK_PARAMETERS),
-    len(rows), m) and the memory rows derived from them, the leader's
-    ``gains`` (len(rows), 3) and its exact transition (kept where the row's leader is the one it
-    had), every truck at v_ref at its desired gap plus ``errors`` [m], zero acceleration, input
-    and controller state, step 0, and communication at equilibrium (comm.start_row) with the
-    rows' loss model and sensor noise stds. (The switching pointer and the streams are the
-    batch's to set.) ``trucks`` holds the leading values (schema.truck_parameter_rows); the
-    others must equal ``link_parameters`` (what the batch holds once for every row).
-    Raises ValueError if a row needs memory rows the block lacks, or has other links' parameters."""
-    misfit = np.zeros(rows.size, dtype=np.bool_)
-    other_links = np.zeros(rows.size, dtype=np.bool_)
-    held = trucks.shape[0]
-    for k in prange(rows.size):
-        b = rows[k]
-        k1, k2, k3 = gains[k, 0], gains[k, 1], gains[k, 2]
-        tau, h = values[TAU, k, 0], values[H, k, 0]
-        same_leader = (counters[LEADER_READY, b] == 1 and platoon[K1, b] == k1 and platoon[K2, b] == k2
-                       and platoon[K3, b] == k3 and trucks[TAU, b, 0] == tau and trucks[H, b, 0] == h)  # fmt: skip
-        if not same_leader:
-            dynamics.leader_transition_into(leader[b], k1, k2, k3, tau, h, dt)
-            counters[LEADER_READY, b] = 1
-        for p in range(held):
-            for i in range(state.shape[2]):
-                trucks[p, b, i] = values[p, k, i]
-        for p in range(held, values.shape[0]):
-            for i in range(state.shape[2]):
-                if values[p, k, i] != link_parameters[p - held, i]:
-                    other_links[k] = True
-        for i in range(state.shape[2]):
-            memory[ONE_MINUS_E, b, i] = dynamics.one_minus_decay(trucks[TAU, b, i], dt)
-            for f in range(state.shape[0]):
-                state[f, b, i] = 0.0
-            state[SPEED, b, i] = v_ref[k]
-            memory[ACC_BEFORE, b, i] = 0.0
-        state[GAP, b, 0] = math.inf
-        for i in range(1, state.shape[2]):
-            r, h_i, length = trucks[R, b, i], trucks[H, b, i], trucks[LENGTH, b, i]
-            state[POSITION, b, i] = state[POSITION, b, i - 1] - (r + h_i * v_ref[k] + errors[k, i] + length)
-            gap = dynamics.gap_to_predecessor(state[POSITION, b, i - 1], state[POSITION, b, i], length)
-            state[GAP, b, i] = gap
-            state[ERROR, b, i] = dynamics.spacing_error_of(gap, v_ref[k], r, h_i)
-        platoon[LEADER_COMMAND, b] = 0.0
-        platoon[V_REF, b] = v_ref[k]
-        platoon[DISTURBANCE, b] = 0.0
-        platoon[K1, b], platoon[K2, b], platoon[K3, b] = k1, k2, k3
-        fit = comm.start_row(messages, memory, values[:, k], platoon, b, dt, loss_model, noise_std)
-        counters[IDEAL_V2V, b] = 1 if fit != 0 else 0
-        misfit[k] = fit < 0
-        counters[STEP_COUNT, b] = 0
-        counters[ACTIVE, b] = 1
-    if misfit.any():
-        raise ValueError("a row has links that delay or lose messages, or noisy sensors, but its batch was built "
-                         "without their memory rows: build it with PlatoonBatch(..., noisy=True, links=True)")
-    if other_links.any():
-        raise ValueError("a row's links have other parameters than the link_parameters its batch holds for every "
-                         "row: build the batch with link_parameters=None")
-
-
-#: On one thread, and on numba's threads: each new leader costs two 6x6 matrix exponentials
-#: (under 2 us for both), and a row reset right after a step, whose blocks are out of cache, ~3 us in all.
-#: Two threads matched one at 8 such rows and took 0.57 of its time at 64.
-start_rows = jit(_start_rows)
-start_rows_parallel = parallel_jit(_start_rows)
-PARALLEL_RESETS = 12

@@ -284,7 +284,7 @@ def _realise(config: PlatoonConfig, handles: np.ndarray) -> RealisedRows:
     n = handles.shape[0]
     values = fixed.repeat(n, axis=1)  # the drawn rows are overwritten
     permutation = np.empty((n, fixed.shape[2]), dtype=np.int64)
-    gains = _draw_and_order(handles, values, permutation, *plan)
+    gains = draw_and_order(handles, values, permutation, *plan)
     return RealisedRows(values=values, permutation=permutation, gains=gains)
 
 
@@ -293,7 +293,7 @@ _AS_GIVEN, _ASCENDING, _DESCENDING = (ORDERS.index(name) for name in ("as_given"
 
 
 @jit
-def _draw_and_order(handles, values, permutation, drawn, bounds, shuffle_order, order, first, mirror, c2, c1, c0):
+def draw_and_order(handles, values, permutation, drawn, bounds, shuffle_order, order, first, mirror, c2, c1, c0):
     """In place, per row: draw the randomised parameters ``drawn`` (rows of ``values``)
     uniformly in ``bounds`` from the row's generator, as one ``uniform(low, high, m)``
     each would (low + (high - low) u); shuffle the trucks behind ``first`` if asked (as

@@ -15,7 +15,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from platoon_gym import kernel
+from platoon_gym import kernel, reset_kernel
 from platoon_gym.batch import PlatoonBatch, row_index
 from platoon_gym.buffers import BufferPool
 from platoon_gym.config import TaskConfig, check_reset_options
@@ -48,12 +48,15 @@ class PlatoonTask:
     """
 
     def __getstate__(self) -> dict:
-        # a copy holds arrays of its own, and generators at other addresses (read in __setstate__)
+        # a copy holds arrays of its own, generators at other addresses (read in __setstate__), and
+        # configs at other addresses (the scenario cache's keys are their ids)
         return {**self.__dict__, "_arguments": (-1, ()), "_obs_pool": BufferPool(), "_published_links": None,
-                "_published_link_parameters": None, "_row_views": (-1, None, None)}
+                "_published_link_parameters": None, "_row_views": (-1, None, None), "_scenario_cache": {},
+                "_one_group": None}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self._one_group = _one_group(self.config)
         rows = np.flatnonzero(self._has_generator)
         if rows.size:
             self._handles[rows] = generator_handles(self._generators_of(rows))
@@ -102,6 +105,7 @@ class PlatoonTask:
         self._warned_leader_zero = False
         self._scenario_cache: dict[tuple, Any] = {}  # a choice's cache key -> Disturbance
         self._single_config = row_configs is None or all(c is config for c in configs)
+        self._one_group = _one_group(config)
         self._arguments: tuple = (-1, ())  # (batch layout version, kernel arguments)
         #: the compiled step for this batch's size (threads pay off for large batches)
         self._step = kernel.step_parallel if n_platoons >= kernel.PARALLEL_ROWS else kernel.step
@@ -128,7 +132,12 @@ class PlatoonTask:
         (an autoreset). ``options``: one per row (each may be None); None: none at all.
         Every option is validated before anything changes. :attr:`last_obs` becomes a
         new array, unless ``obs_in_place`` (the caller has not handed the current one
-        out, e.g. an autoreset right after a step)."""
+        out, e.g. an autoreset right after a step).
+
+        Where only compiled code draws (TaskConfig.draws_only_compiled and a scenario that
+        draws nothing) and fewer than reset_kernel.PARALLEL_RESETS rows of one config
+        reset, the reset is one compiled call (reset_kernel.reset_rows): the single env's
+        randomised reset, and most autoresets of a vector env."""
         rows = np.asarray(rows, dtype=np.intp)
         index = row_index(rows)
         groups = self._groups(rows, options)  # validates every option first
@@ -136,20 +145,64 @@ class PlatoonTask:
             if not self._has_generator[index].all():
                 raise ValueError("reset_rows without generators needs rows that were reset with one before")
         else:
-            self._keep_generators(rows, index, rngs)
+            self._keep_generators(rows, rngs)
+        obs = self.last_obs if obs_in_place else self._obs_pool.copy(self.last_obs)  # the last one may be held
+        disturbance = self._compiled_reset_disturbance(groups, rows)
+        if disturbance is not None:
+            self._reset_compiled(rows, index, groups[0][0], disturbance, obs)
+        else:
+            self._reset_groups(rows, index, groups, obs)
+        if self.follower_state is not None:
+            self.follower_state[index] = 0.0
+        if self.agent_rewards:
+            self.agent_terms[:, index] = 0.0
+        self.last_obs = obs
+
+    def _compiled_reset_disturbance(self, groups: list[tuple], rows: np.ndarray) -> Disturbance | None:
+        """The one disturbance of every row where the reset can be one compiled call
+        (reset_kernel.reset_rows): one group of rows, too few for the threaded start, and
+        nothing drawn outside compiled code (a scenario that draws nothing, see
+        TaskConfig.draws_only_compiled); else None."""
+        if len(groups) != 1 or rows.size >= reset_kernel.PARALLEL_RESETS or not groups[0][0].draws_only_compiled:
+            return None
+        name, _, key = choice = groups[0][1]
+        cached = self._scenario_cache.get(key)
+        if cached is not None or draws_from_generator(name):
+            return cached
+        return self._scenarios(choice, rows)
+
+    def _reset_compiled(self, rows: np.ndarray, index: np.ndarray | slice, cfg: TaskConfig, disturbance: Disturbance,
+                        obs: np.ndarray) -> None:  # fmt: skip
+        if cfg.control == "ego":  # a fixed ego (draws_only_compiled)
+            self.controlled[index, 0] = int(cfg.ego)
+        b = self.batch
+        first_k3_above_one = reset_kernel.reset_rows(
+            rows, self._handles[index], cfg.platoon._draw_plan, cfg.platoon.v_ref, cfg.loss_model_index,
+            cfg.sensor_noise_std, cfg.draws_while_stepping, self.controlled, obs, self.follower_obs,
+            self.follower_policy is not None, self.flags, self.scores, *b.begin_reset(rows, disturbance))
+        if first_k3_above_one >= 0 and not self._warned_leader_zero:  # see the warning
+            row = rows[first_k3_above_one]
+            gains = b.platoon[[kernel.K1, kernel.K2, kernel.K3], row]
+            self._warn_if_leader_non_minimum_phase(gains, b.trucks[kernel.TAU, row, 0], b.trucks[kernel.H, row, 0])
+
+    def _reset_groups(self, rows: np.ndarray, index: np.ndarray | slice, groups: list[tuple], obs: np.ndarray) -> None:
+        """The reset of ``rows`` group by group, with numpy's draws in Python where a config
+        has them (see reset_rows for their order)."""
         handles = self._handles[index]
         m = self.n_trucks
         for cfg, choice, members in groups:
-            if len(groups) == 1:  # members is every position, in order
+            if members is None:  # one group: every row
                 group_rows, group_handles = rows, handles
             else:
                 group_rows, group_handles = rows[members], handles[members]
             realised = realise_rows(cfg.platoon, None, group_handles)
-            if not self._warned_leader_zero and realised.gains[0, 2] > 1.0:  # k3 > 1: see the warning
-                self._warn_if_leader_non_minimum_phase(realised.gains[0], realised.values[kernel.TAU, 0, 0],
-                                                       realised.values[kernel.H, 0, 0])  # fmt: skip
+            above = np.flatnonzero(realised.gains[:, 2] > 1.0)  # k3 > 1: see the warning
+            if above.size and not self._warned_leader_zero:
+                k = above[0]
+                self._warn_if_leader_non_minimum_phase(realised.gains[k], realised.values[kernel.TAU, k, 0],
+                                                       realised.values[kernel.H, k, 0])  # fmt: skip
             disturbances = self._scenarios(choice, group_rows)
-            errors = np.zeros((members.size, m))
+            errors = np.zeros((group_rows.size, m))
             if cfg.control == "ego" or cfg.initial_spacing_error_std > 0:
                 for k, (row, rng) in enumerate(zip(group_rows.tolist(), self._generators_of(group_rows))):
                     if cfg.control == "ego":
@@ -158,39 +211,32 @@ class PlatoonTask:
                         errors[k, 1:] = rng.normal(0.0, cfg.initial_spacing_error_std, size=m - 1)
             streams = None
             if cfg.draws_while_stepping:
-                streams = np.empty(members.size, dtype=np.int64)  # each row's last draw, compiled
+                streams = np.empty(group_rows.size, dtype=np.int64)  # each row's last draw, compiled
                 int64_seeds(group_handles, streams)
-            self.batch.set_rows(group_rows, realised, np.full(members.size, cfg.platoon.v_ref), disturbances,
+            self.batch.set_rows(group_rows, realised, np.full(group_rows.size, cfg.platoon.v_ref), disturbances,
                                 errors, cfg.loss_model_index, cfg.sensor_noise_std, streams)  # fmt: skip
-        if self.follower_state is not None:
-            self.follower_state[index] = 0.0
-        self.flags[:, index] = False
-        self.scores[:, index] = 0.0
-        if self.agent_rewards:
-            self.agent_terms[:, index] = 0.0
-        obs = self.last_obs if obs_in_place else self._obs_pool.copy(self.last_obs)  # the last one may be held
         b = self.batch
-        kernel.observe_rows(rows, b.state, b.memory, b.messages, b.trucks, b.platoon, b.counters, self.controlled, obs,
-                            self.follower_obs, self.follower_policy is not None, b.dt)  # fmt: skip
-        self.last_obs = obs
+        reset_kernel.first_observation(rows, b.state, b.memory, b.messages, b.trucks, b.platoon, b.counters,
+                                       self.controlled, obs, self.follower_obs, self.follower_policy is not None, b.dt,
+                                       self.flags, self.scores)  # fmt: skip
 
-    def _keep_generators(self, rows: np.ndarray, index: np.ndarray | slice, rngs: Sequence[np.random.Generator]) -> None:
+    def _keep_generators(self, rows: np.ndarray, rngs: Sequence[np.random.Generator]) -> None:
         """Each row's generator is now rngs[k]; its platoon_gym.draws handles are read again only
         for a new generator."""
         for row, rng in zip(rows.tolist(), rngs):
             if self._generator_of_row[row] is not rng:
                 self._generator_of_row[row] = rng
                 self._handles[row] = generator_handles([rng])[0]
-        self._has_generator[index] = True
+                self._has_generator[row] = True
 
     def _groups(self, rows: np.ndarray, options: Sequence[Mapping[str, Any] | None] | None) -> list[tuple]:
         """(TaskConfig, scenario choice, positions in ``rows``) of each group of rows that
         share a config and a scenario; a choice is (name, parameters, cache key), the key
-        naming a scenario that draws nothing so that it is compiled once. Every option
-        is validated here, before anything changes."""
+        naming a scenario that draws nothing so that it is compiled once. One group of
+        every row has positions None. Every option is validated here, before anything
+        changes."""
         if self._single_config and (options is None or all(option is None for option in options)):  # one group
-            cfg = self.config
-            return [(cfg, (cfg.scenario, cfg.scenario_params, ("config", id(cfg))), np.arange(rows.size))]
+            return [self._one_group]
         if options is None:
             options = [None] * rows.size
         groups: dict[tuple[int, int], tuple] = {}
@@ -212,6 +258,8 @@ class PlatoonTask:
             if key not in groups:
                 groups[key] = (cfg, choice, [])
             groups[key][2].append(k)
+        if len(groups) == 1:
+            return [(cfg, choice, None) for cfg, choice, _ in groups.values()]
         return [(cfg, choice, np.asarray(members)) for cfg, choice, members in groups.values()]
 
     def _generators_of(self, rows: np.ndarray) -> list[np.random.Generator]:
@@ -245,7 +293,7 @@ class PlatoonTask:
                 "m/s per m/s^2), and under tight input limits its controller can wind up, which ends the episode "
                 "(info['leader_diverged']). Choose other leader_poles or a larger leader tau (docs/model.md "
                 "section 3).",
-                stacklevel=5,
+                stacklevel=6,
             )
 
     # --- step -------------------------------------------------------------------------------
@@ -398,6 +446,11 @@ class PlatoonTask:
         return info
 
 
+
+
+def _one_group(config: TaskConfig) -> tuple:
+    """PlatoonTask._groups' one group where every row has ``config`` and its scenario."""
+    return config, (config.scenario, config.scenario_params, ("config", id(config))), None
 
 
 def _shared_link_parameters(configs: Sequence[TaskConfig]) -> np.ndarray | None:

@@ -14,7 +14,7 @@ import pytest
 import scipy.linalg
 
 import platoon_gym  # noqa: F401  (registers the ids)
-from platoon_gym import dynamics, kernel, schema
+from platoon_gym import dynamics, kernel, reset_kernel, schema
 from platoon_gym.actions import ACTION_BOUND, action_to_command, command_to_action
 from platoon_gym.env import PlatoonEnv
 from platoon_gym.leader import leader_gains_from_poles
@@ -226,9 +226,9 @@ def test_a_block_that_is_never_copied_keeps_no_log_of_its_writes():
 
 _THREADED_RESET_ONLY = """
 import numba, platoon_gym
-from platoon_gym import kernel
+from platoon_gym import reset_kernel
 from platoon_gym.vector_env import PlatoonVectorEnv
-envs = PlatoonVectorEnv(kernel.PARALLEL_RESETS, **platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"])
+envs = PlatoonVectorEnv(reset_kernel.PARALLEL_RESETS, **platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"])
 envs.reset(seed=0)  # one reset of PARALLEL_RESETS rows: the threaded start, and nothing else threaded
 print(numba.threading_layer())  # raises where no threaded code ran
 """
@@ -238,7 +238,7 @@ def test_the_threaded_reset_is_compiled_and_cached_apart_from_the_one_thread_res
     """numba names a cache entry after the function and keys it by signature alone, not by
     ``parallel``: compiled from one function, the two resets shared one entry on disk, and
     whichever was cached first served both (threads for one row, or none for hundreds)."""
-    serial, threaded = kernel.start_rows, kernel.start_rows_parallel
+    serial, threaded = reset_kernel.start_rows, reset_kernel.start_rows_parallel
     assert threaded.py_func.__code__ is serial.py_func.__code__  # one source
     assert threaded.py_func.__qualname__ != serial.py_func.__qualname__  # two cache entries
     assert threaded.targetoptions.get("parallel") and not serial.targetoptions.get("parallel")
