@@ -84,9 +84,9 @@ class TaskConfig:
 
     @functools.cached_property
     def draws_only_compiled(self) -> bool:
-        """Whether a reset draws nothing in Python but its scenario's numbers: no random
-        ego, no initial spacing errors (platoon_gym.reset_kernel)."""
-        return not (self.control == "ego" and self.ego == "random") and self.initial_spacing_error_std == 0
+        """Whether a reset draws nothing in Python but its scenario's numbers: no initial
+        spacing errors (platoon_gym.reset_kernel)."""
+        return self.initial_spacing_error_std == 0
 
     @functools.cached_property
     def ideal_v2v(self) -> bool:

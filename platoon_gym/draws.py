@@ -13,11 +13,14 @@ those addresses, and the compiled functions here call them directly:
 * :func:`shuffle` is ``Generator.shuffle`` of a 1-D array: Fisher-Yates from the
   last element down, each index drawn by numpy's ``random_interval`` (a mask of
   the next power of two, ``next_uint32`` below 2^32, rejection above ``i``);
+* :func:`integer_below` is ``Generator.integers(low, high)`` of one int64 (the random
+  ego): numpy's Lemire method, the high half of ``next_uint32`` times the range,
+  redrawn while the low half falls below 2^32 mod the range;
 * :func:`int64_seeds` is ``Generator.integers`` over the whole int64 range (the
   seed of a row's stream, platoon_gym.comm): numpy draws a range of 2^64 numbers
   as its low end plus one ``next_uint64``, modulo 2^64.
 
-All three advance the generator exactly as numpy's methods do (tests/test_draws.py
+All four advance the generator exactly as numpy's methods do (tests/test_draws.py
 checks numbers and the stream after them for every bit generator numpy ships).
 They bypass the Generator's lock: use them where nothing else draws from the
 same generator at the same time (a batch's reset).
@@ -120,6 +123,24 @@ def shuffle(handle, x):
     for i in range(x.size - 1, 0, -1):
         j = _random_interval(handle, i)
         x[i], x[j] = x[j], x[i]
+
+
+_LOW_32_BITS = np.uint64(0xFFFFFFFF)
+
+
+@jit
+def integer_below(handle, low, high):
+    """``Generator.integers(low, high)`` (one int64, ``high`` excluded) of the generator behind
+    ``handle``, for 0 < high - low < 2^32: no draw where high - low = 1."""
+    if high - low == 1:
+        return low
+    span = np.uint64(high - low)  # numpy's rng_excl
+    product = np.uint64(_next_uint32(handle[NEXT_UINT32], handle[STATE])) * span
+    if product & _LOW_32_BITS < span:  # span is an upper bound of the threshold: most draws stop here
+        threshold = (_LOW_32_BITS - (span - np.uint64(1))) % span  # 2^32 mod span
+        while product & _LOW_32_BITS < threshold:
+            product = np.uint64(_next_uint32(handle[NEXT_UINT32], handle[STATE])) * span
+    return low + np.int64(product >> np.uint64(32))
 
 
 @jit

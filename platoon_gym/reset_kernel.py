@@ -9,8 +9,8 @@ parameters and the seed are drawn in compiled code (:mod:`platoon_gym.draws`); t
 others, where a config has them, are numpy's own draws in Python between the two, so
 such a reset takes three compiled calls (draw the parameters, :func:`start_rows`,
 :func:`first_observation`) and Python's bookkeeping around them. Where none of them
-draws (a scenario that draws nothing, a fixed ego, no initial spacing errors: the
-registered ids), :func:`reset_rows` does it all at once, drawing the same numbers in
+draws (a scenario that draws nothing, no initial spacing errors: the registered ids),
+:func:`reset_rows` does it all at once, drawing the same numbers in
 the same order: a single env's randomised reset took 36 us of Python and compiled
 calls that way, against 12 us at once.
 """
@@ -24,7 +24,7 @@ from numba import prange
 
 from platoon_gym import comm, dynamics
 from platoon_gym._jit import jit, parallel_jit
-from platoon_gym.draws import int64_seeds
+from platoon_gym.draws import int64_seeds, integer_below
 from platoon_gym.kernel import (ACC_BEFORE, ACTIVE, DISTURBANCE, DRAWS, ERROR, GAP, H, IDEAL_V2V, K1, K2, K3,
                                 LEADER_COMMAND, LEADER_READY, LENGTH, ONE_MINUS_E, POSITION, R, SPEED, STEP_COUNT,
                                 STREAM, SWITCH_NEXT, TAU, V_REF, observe)
@@ -124,14 +124,20 @@ def first_observation(rows, state, memory, messages, trucks, platoon, counters, 
             write_follower_obs, dt, True)  # fmt: skip
 
 
+#: reset_rows' ``ego``: every follower is controlled, or the ego is drawn
+NO_EGO, RANDOM_EGO = 0, -1
+
+
 @jit
-def reset_rows(rows, handles, plan, v_ref, loss_model, noise_std, seed_streams, controlled, obs, follower_obs,
+def reset_rows(rows, handles, plan, ego, v_ref, loss_model, noise_std, seed_streams, controlled, obs, follower_obs,
                write_follower_obs, flags, scores, state, memory, messages, trucks, platoon, counters, leader,
                permutation, has_params, first_switch, dt, link_parameters):  # fmt: skip
     """The reset of ``rows`` of one config where only compiled code draws: per row, its
     parameters from the generator behind ``handles[k]`` (``plan``: the config's
     ``PlatoonConfig._draw_plan``, as :func:`platoon_gym.params.realise_rows` draws them),
-    then its stream's seed if ``seed_streams``; then :func:`start_rows` at ``v_ref`` with
+    its ego (``ego``: the truck index of a fixed one, RANDOM_EGO to draw it as
+    ``integers(1, n_trucks)``, NO_EGO where every follower is controlled), then its
+    stream's seed if ``seed_streams``; then :func:`start_rows` at ``v_ref`` with
     no spacing errors and :func:`first_observation`. The arguments from ``state`` on are
     PlatoonBatch.begin_reset's. Returns the first k whose leader gains have k3 > 1 (see
     PlatoonTask's warning), or -1."""
@@ -145,6 +151,9 @@ def reset_rows(rows, handles, plan, v_ref, loss_model, noise_std, seed_streams, 
     order = np.empty((n, m), dtype=np.int64)
     gains = draw_and_order(handles, values, order, plan[1], plan[2], plan[3], plan[4], plan[5], plan[6], plan[7],
                            plan[8], plan[9])  # fmt: skip
+    if ego != NO_EGO:
+        for k in range(n):
+            controlled[rows[k], 0] = integer_below(handles[k], 1, m) if ego == RANDOM_EGO else ego
     streams = np.empty(n if seed_streams else 0, dtype=np.int64)
     int64_seeds(handles, streams)
     start_rows(rows, values, gains, order, np.full(n, v_ref), np.zeros((n, m)), loss_model, noise_std, streams, state,

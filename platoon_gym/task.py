@@ -173,11 +173,13 @@ class PlatoonTask:
 
     def _reset_compiled(self, rows: np.ndarray, index: np.ndarray | slice, cfg: TaskConfig, disturbance: Disturbance,
                         obs: np.ndarray) -> None:  # fmt: skip
-        if cfg.control == "ego":  # a fixed ego (draws_only_compiled)
-            self.controlled[index, 0] = int(cfg.ego)
+        if cfg.control != "ego":
+            ego = reset_kernel.NO_EGO
+        else:
+            ego = reset_kernel.RANDOM_EGO if cfg.ego == "random" else int(cfg.ego)
         b = self.batch
         first_k3_above_one = reset_kernel.reset_rows(
-            rows, self._handles[index], cfg.platoon._draw_plan, cfg.platoon.v_ref, cfg.loss_model_index,
+            rows, self._handles[index], cfg.platoon._draw_plan, ego, cfg.platoon.v_ref, cfg.loss_model_index,
             cfg.sensor_noise_std, cfg.draws_while_stepping, self.controlled, obs, self.follower_obs,
             self.follower_policy is not None, self.flags, self.scores, *b.begin_reset(rows, disturbance))
         if first_k3_above_one >= 0 and not self._warned_leader_zero:  # see the warning

@@ -24,6 +24,9 @@ CASES = {
         "randomize": {"tau": (0.4, 1.2), "h": (0.3, 0.9), "u_max": (1.0, 2.0)}},
     "drawn, ascending among the followers": {**HETEROGENEOUS, "order": "ascending", "order_scope": "followers"},
     "a fixed ego": {**HETEROGENEOUS, "control": "ego", "ego": 2},
+    "a random ego": platoon_gym.ENV_IDS["PlatoonGym/HeterogeneousEgo-v1"],
+    "a random ego, degraded": {**platoon_gym.ENV_IDS["PlatoonGym/ThesisEgo-v1"], **DEGRADED, "n_trucks": 7},
+    "a random ego of one follower (nothing to draw)": {**platoon_gym.ENV_IDS["PlatoonGym/ThesisEgo-v1"], "n_trucks": 2},
 }
 #: every array of the batch and the task a reset writes
 BLOCKS = ("state", "memory", "messages", "trucks", "platoon", "counters", "leader", "permutation", "has_params",
@@ -65,8 +68,8 @@ def test_the_reset_in_one_compiled_call_equals_the_reset_group_by_group(kwargs, 
 
 
 def test_a_reset_that_draws_in_python_goes_group_by_group(monkeypatch):
-    """A scenario that draws from the generator, a random ego, initial spacing errors: numpy's
-    own draws, between the parameters' and the stream's, keep the reset group by group."""
+    """A scenario that draws from the generator, initial spacing errors: numpy's own draws,
+    between the parameters' and the stream's, keep the reset group by group."""
     calls = []
     one_call = reset_kernel.reset_rows
     monkeypatch.setattr(reset_kernel, "reset_rows", lambda *a: calls.append(1) or one_call(*a))
