@@ -391,9 +391,10 @@ class PlatoonTask:
         trucks = views[4].copy()
         if b.link_parameters is not None:
             trucks = self._with_link_parameters(trucks)
-        info = self._assemble(int(b.counters[kernel.STEP_COUNT, row]) * b.dt, views[3].copy(), trucks,
-                              float(b.platoon[kernel.DISTURBANCE, row]), flags, scores,
-                              int(self.controlled[row, 0]) + 1 if self._ego else None, self._links(row))  # fmt: skip
+        # (.item: Python numbers without numpy scalars in between)
+        info = self._assemble(b.counters.item(kernel.STEP_COUNT, row) * b.dt, views[3].copy(), trucks,
+                              b.platoon.item(kernel.DISTURBANCE, row), flags, scores,
+                              self.controlled.item(row, 0) + 1 if self._ego else None, self._links(row))  # fmt: skip
         return scores[-1], flags[kernel.TERMINATED], flags[kernel.TRUNCATED], info
 
     def _with_link_parameters(self, trucks: np.ndarray, publish: bool = False) -> Sequence[np.ndarray]:
