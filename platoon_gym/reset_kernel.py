@@ -1,18 +1,17 @@
 """The compiled reset of a batch's rows: the start of an episode at equilibrium, its
 first observation, and, where nothing at a reset draws outside compiled code, both
-together with the parameters' draws in one call.
+together with the draws in one call.
 
 A reset draws from each row's generator, in this order (``PlatoonTask.reset_rows``):
 the parameters (:func:`platoon_gym.params.realise_rows`), the scenario, the ego, the
 initial spacing errors, and the seed of the row's stream (where its steps draw). The
-parameters and the seed are drawn in compiled code (:mod:`platoon_gym.draws`); the
-others, where a config has them, are numpy's own draws in Python between the two, so
-such a reset takes three compiled calls (draw the parameters, :func:`start_rows`,
-:func:`first_observation`) and Python's bookkeeping around them. Where none of them
-draws (a scenario that draws nothing, no initial spacing errors: the registered ids),
-:func:`reset_rows` does it all at once, drawing the same numbers in
-the same order: a single env's randomised reset took 36 us of Python and compiled
-calls that way, against 12 us at once.
+parameters, the ego and the seed are drawn in compiled code (:mod:`platoon_gym.draws`).
+A scenario that draws and initial spacing errors are numpy's own draws in Python, between
+the parameters' and the seed's, so such a reset takes three compiled calls (draw the
+parameters, :func:`start_rows`, :func:`first_observation`) and Python's bookkeeping
+around them. Where neither draws (every registered id), :func:`reset_rows` does it all
+at once, drawing the same numbers in the same order: the single env's randomised reset
+spent 36 us in ``PlatoonTask.reset_rows`` the first way, 15 us the second.
 """
 
 from __future__ import annotations
