@@ -195,14 +195,20 @@ def main(argv: list[str] | None = None) -> None:
     scale = 0.3 if args.quick else 1.0
     rows: list[tuple[str, str, str]] = []  # (measurement, median, ratio to CartPole)
 
-    def add(name: str, value: float, unit: str, reference: float | None = None, note: str = "") -> None:
-        ratio = f"{value / reference:.2f}x" if reference else ""
-        rows.append((name, f"{value:,.0f} {unit}" + (f" ({note})" if note else ""), ratio))
-        print(f"  {name}: {value:,.0f} {unit} {ratio}", file=sys.stderr, flush=True)
+    def add(name: str, value: float, unit: str, ratio: float | None = None, note: str = "") -> None:
+        shown = f"{ratio:.2f}x" if ratio else ""
+        rows.append((name, f"{value:,.0f} {unit}" + (f" ({note})" if note else ""), shown))
+        print(f"  {name}: {value:,.0f} {unit} {shown}", file=sys.stderr, flush=True)
 
-    def rate_and_ends(fn: Callable[[], tuple[float, float]]) -> tuple[float, float]:
-        runs = [fn() for _ in range(repeats)]
-        return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
+    def paired(reference: Callable[[], tuple[float, float]],
+               measured: Callable[[], tuple[float, float]]) -> tuple[float, float, float, float]:  # fmt: skip
+        """(reference's rate, the rate, their ratio, the measured run's second number): medians
+        over ``repeats`` rounds of the reference run then the measured one, the ratio each
+        round's. A shared machine's speed drifts over minutes (twofold in one run of the
+        link-parameter round's machine), so a ratio is only taken of two runs side by side."""
+        rounds = [(reference()[0], *measured()) for _ in range(repeats)]
+        return (statistics.median(r[0] for r in rounds), statistics.median(r[1] for r in rounds),
+                statistics.median(r[1] / r[0] for r in rounds), statistics.median(r[2] for r in rounds))
 
     import numba
 
@@ -212,31 +218,38 @@ def main(argv: list[str] | None = None) -> None:
     static = make_baseline("static_feedback")
 
     # --- realistic workloads: episodes end where they end, and reset ---------------------------
-    cart_vec, _ = rate_and_ends(lambda: vector_rate(
-        lambda: gym.make_vec("CartPole-v1", num_envs=4096, vectorization_mode="vector_entry_point"),
-        int(300 * scale), 4096))  # fmt: skip
+    def cart_vector() -> tuple[float, float]:
+        return vector_rate(lambda: gym.make_vec("CartPole-v1", num_envs=4096, vectorization_mode="vector_entry_point"),
+                           int(300 * scale), 4096)  # fmt: skip
+
+    def platoon_vector(policy: Any = None, **kwargs: Any) -> Callable[[], tuple[float, float]]:
+        return lambda: vector_rate(lambda: gym.make_vec(ENV_ID, num_envs=4096, n_trucks=10, **kwargs),
+                                   int(301 * scale), 40960, policy)  # fmt: skip
+
+    cart_vec, rate, ratio, ends = paired(cart_vector, platoon_vector())
     add("CartPole-v1 vector env, N = 4096, random actions, its autoresets", cart_vec, "env-steps/s")
-    rate, ends = rate_and_ends(lambda: vector_rate(lambda: gym.make_vec(ENV_ID, num_envs=4096, n_trucks=10),
-                                                   int(301 * scale), 40960))  # fmt: skip
-    add("platoon vector env, N = 4096 x 10, random actions, autoresets", rate, "truck-steps/s", cart_vec,
+    add("platoon vector env, N = 4096 x 10, random actions, autoresets", rate, "truck-steps/s", ratio,
         f"{ends:.0f} episode ends a step")
-    rate, ends = rate_and_ends(lambda: vector_rate(lambda: gym.make_vec(ENV_ID, num_envs=4096, n_trucks=10),
-                                                   int(301 * scale), 40960, static))  # fmt: skip
-    add("platoon vector env, N = 4096 x 10, static feedback's actions, autoresets", rate, "truck-steps/s", cart_vec,
+    _, rate, ratio, ends = paired(cart_vector, platoon_vector(static))
+    add("platoon vector env, N = 4096 x 10, static feedback's actions, autoresets", rate, "truck-steps/s", ratio,
         f"{ends:.1f} episode ends a step")
-    comm_off = rate
-    rate, ends = rate_and_ends(lambda: vector_rate(lambda: gym.make_vec(ENV_ID, num_envs=4096, n_trucks=10, **DEGRADED_V2V),
-                                                   int(301 * scale), 40960, static))  # fmt: skip
+    _, rate, of_ideal, _ = paired(platoon_vector(static), platoon_vector(static, **DEGRADED_V2V))
+    _, _, ratio, _ = paired(cart_vector, platoon_vector(static, **DEGRADED_V2V))
     add("platoon vector env, N = 4096 x 10, static feedback's actions, autoresets, 0.2 s V2V delay, 30 % burst "
-        "loss, sensor noise", rate, "truck-steps/s", cart_vec, f"{rate / comm_off:.2f}x of ideal V2V")
-    cart, _ = rate_and_ends(lambda: single_env_rate(lambda: gym.make("CartPole-v1"), steps))
-    add("CartPole-v1 single env, random actions, resets", cart, "steps/s")
+        "loss, sensor noise", rate, "truck-steps/s", ratio, f"{of_ideal:.2f}x of ideal V2V")
+
+    def cart_single() -> tuple[float, float]:
+        return single_env_rate(lambda: gym.make("CartPole-v1"), steps)
+
     for m in (4, 10):
-        rate, resets = rate_and_ends(lambda: single_env_rate(lambda: gym.make(ENV_ID, n_trucks=m), steps))
-        add(f"platoon single env, {m} trucks, tau drawn every reset, random actions, resets", rate, "steps/s", cart,
+        cart, rate, ratio, resets = paired(cart_single,
+                                           lambda: single_env_rate(lambda: gym.make(ENV_ID, n_trucks=m), steps))
+        if m == 4:
+            add("CartPole-v1 single env, random actions, resets", cart, "steps/s")
+        add(f"platoon single env, {m} trucks, tau drawn every reset, random actions, resets", rate, "steps/s", ratio,
             f"{resets:.0f} resets per 1000 steps")
-    rate, resets = rate_and_ends(lambda: single_env_rate(lambda: gym.make(ENV_ID), steps, static))
-    add("platoon single env, 4 trucks, static feedback's actions, resets", rate, "steps/s", cart,
+    _, rate, ratio, resets = paired(cart_single, lambda: single_env_rate(lambda: gym.make(ENV_ID), steps, static))
+    add("platoon single env, 4 trucks, static feedback's actions, resets", rate, "steps/s", ratio,
         f"{resets:.0f} resets per 1000 steps")
     add("randomised reset, single env (Heterogeneous-v1)", median(lambda: reset_cost_us(lambda: gym.make(ENV_ID),
                                                                                        int(2000 * scale)), repeats),
@@ -248,10 +261,14 @@ def main(argv: list[str] | None = None) -> None:
     stepping = dict(n_trucks=10, duration=1e6, scenario="thesis", scenario_params=None)
     for n in ((64, 4096) if args.quick else (64, 1024, 4096, 16384)):
         n_steps = max(20, int(scale * min(2000, 600_000 // n)))
-        rate, _ = rate_and_ends(lambda n=n: vector_rate(lambda: gym.make_vec(ENV_ID, num_envs=n, **stepping),
-                                                        n_steps, 10 * n))  # fmt: skip
-        add(f"steps only (no episode ends in the window): vector env, N = {n} x 10", rate, "truck-steps/s",
-            cart_vec if n == 4096 else None)  # fmt: skip
+        def stepped(n: int = n, n_steps: int = n_steps) -> tuple[float, float]:
+            return vector_rate(lambda: gym.make_vec(ENV_ID, num_envs=n, **stepping), n_steps, 10 * n)
+
+        if n == 4096:
+            _, rate, ratio, _ = paired(cart_vector, stepped)
+        else:
+            rate, ratio = median(lambda: stepped()[0], repeats), None
+        add(f"steps only (no episode ends in the window): vector env, N = {n} x 10", rate, "truck-steps/s", ratio)
     n_memory = 4096 if args.quick else 16384
     base, peak = peak_memory_mb(n_memory, 320)
     rows.append((f"peak memory, vector env N = {n_memory} x 10, random actions through autoresets",
@@ -272,11 +289,11 @@ def main(argv: list[str] | None = None) -> None:
 
         for n_envs in (8, 64):
             timesteps = n_envs * PPO_SETTINGS["n_steps"] * (2 if args.quick or n_envs == 64 else 4)
-            cart_ppo = median(lambda: ppo_fps(lambda: make_vec_env("CartPole-v1", n_envs=n_envs, seed=0), timesteps),
-                              repeats)  # fmt: skip
+            cart_ppo, fps, ratio, _ = paired(
+                lambda: (ppo_fps(lambda: make_vec_env("CartPole-v1", n_envs=n_envs, seed=0), timesteps), 0.0),
+                lambda: (ppo_fps(lambda: PlatoonSB3VecEnv(n_envs, env_id=EGO_ID), timesteps), 0.0))
             add(f"SB3 PPO, CartPole-v1, DummyVecEnv, n_envs = {n_envs}", cart_ppo, "fps")
-            fps = median(lambda: ppo_fps(lambda: PlatoonSB3VecEnv(n_envs, env_id=EGO_ID), timesteps), repeats)
-            add(f"SB3 PPO, {EGO_ID}, PlatoonSB3VecEnv, n_envs = {n_envs}", fps, "fps", cart_ppo)
+            add(f"SB3 PPO, {EGO_ID}, PlatoonSB3VecEnv, n_envs = {n_envs}", fps, "fps", ratio)
     if not args.skip_report:
         seconds = report_seconds(args.quick)
         what = "python -m platoon_gym.train.evaluate" + (" --suite quick" if args.quick else " (default suite)")
