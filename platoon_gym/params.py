@@ -280,12 +280,7 @@ def realise_rows(config: PlatoonConfig, rngs: Sequence[np.random.Generator] | No
 
 
 def _realise(config: PlatoonConfig, handles: np.ndarray) -> RealisedRows:
-    fixed, *plan = config._draw_plan  # type: ignore[attr-defined]
-    n = handles.shape[0]
-    values = fixed.repeat(n, axis=1)  # the drawn rows are overwritten
-    permutation = np.empty((n, fixed.shape[2]), dtype=np.int64)
-    gains = draw_and_order(handles, values, permutation, *plan)
-    return RealisedRows(values=values, permutation=permutation, gains=gains)
+    return RealisedRows(*draw_rows(handles, *config._draw_plan))  # type: ignore[attr-defined]
 
 
 _TAU, _H, _U_MIN, _U_MAX = (TRUCK_PARAMETER_NAMES.index(name) for name in ("tau", "h", "u_min", "u_max"))
@@ -293,7 +288,24 @@ _AS_GIVEN, _ASCENDING, _DESCENDING = (ORDERS.index(name) for name in ("as_given"
 
 
 @jit
-def draw_and_order(handles, values, permutation, drawn, bounds, shuffle_order, order, first, mirror, c2, c1, c0):
+def draw_rows(handles, fixed, drawn, bounds, shuffle_order, order, first, mirror, c2, c1, c0):
+    """(values, permutation, gains) of len(handles) episodes, as RealisedRows holds them, from a
+    config's draw plan (PlatoonConfig._draw_plan): the ``fixed`` values, the drawn ones
+    overwritten, ordered and the leader's gains matched (:func:`_draw_and_order`)."""
+    n, m = handles.shape[0], fixed.shape[2]
+    values = np.empty((fixed.shape[0], n, m))
+    for p in range(fixed.shape[0]):
+        for k in range(n):
+            for i in range(m):
+                values[p, k, i] = fixed[p, 0, i]
+    permutation = np.empty((n, m), dtype=np.int64)
+    gains = _draw_and_order(handles, values, permutation, drawn, bounds, shuffle_order, order, first, mirror, c2, c1,
+                            c0)  # fmt: skip
+    return values, permutation, gains
+
+
+@jit
+def _draw_and_order(handles, values, permutation, drawn, bounds, shuffle_order, order, first, mirror, c2, c1, c0):
     """In place, per row: draw the randomised parameters ``drawn`` (rows of ``values``)
     uniformly in ``bounds`` from the row's generator, as one ``uniform(low, high, m)``
     each would (low + (high - low) u); shuffle the trucks behind ``first`` if asked (as

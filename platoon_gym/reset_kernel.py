@@ -27,7 +27,7 @@ from platoon_gym.draws import int64_seeds, integer_below
 from platoon_gym.kernel import (ACC_BEFORE, ACTIVE, DISTURBANCE, DRAWS, ERROR, GAP, H, IDEAL_V2V, K1, K2, K3,
                                 LEADER_COMMAND, LEADER_READY, LENGTH, ONE_MINUS_E, POSITION, R, SPEED, STEP_COUNT,
                                 STREAM, SWITCH_NEXT, TAU, V_REF, observe)
-from platoon_gym.params import draw_and_order
+from platoon_gym.params import draw_rows
 
 
 def _start_rows(rows, values, gains, permutation_rows, v_ref, errors, loss_model, noise_std, streams, state, memory,
@@ -140,16 +140,9 @@ def reset_rows(rows, handles, plan, ego, v_ref, loss_model, noise_std, seed_stre
     no spacing errors and :func:`first_observation`. The arguments from ``state`` on are
     PlatoonBatch.begin_reset's. Returns the first k whose leader gains have k3 > 1 (see
     PlatoonTask's warning), or -1."""
-    fixed = plan[0]
-    n, m = rows.size, fixed.shape[2]
-    values = np.empty((fixed.shape[0], n, m))
-    for p in range(fixed.shape[0]):
-        for k in range(n):
-            for i in range(m):
-                values[p, k, i] = fixed[p, 0, i]
-    order = np.empty((n, m), dtype=np.int64)
-    gains = draw_and_order(handles, values, order, plan[1], plan[2], plan[3], plan[4], plan[5], plan[6], plan[7],
-                           plan[8], plan[9])  # fmt: skip
+    n, m = rows.size, plan[0].shape[2]
+    values, order, gains = draw_rows(handles, plan[0], plan[1], plan[2], plan[3], plan[4], plan[5], plan[6], plan[7],
+                                     plan[8], plan[9])  # fmt: skip
     if ego != NO_EGO:
         for k in range(n):
             controlled[rows[k], 0] = integer_below(handles[k], 1, m) if ego == RANDOM_EGO else ego
