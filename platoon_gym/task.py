@@ -23,7 +23,7 @@ from platoon_gym.draws import HANDLE_COLUMNS, generator_handles
 from platoon_gym.observation import N_FEATURES
 from platoon_gym.rewards import REWARD_TERMS
 from platoon_gym.schema import MEMORY_ROWS, STATE_FIELD_NAMES, TRUCK_PARAMETER_NAMES
-from platoon_gym.task_reset import TaskResets, one_group
+from platoon_gym.task_reset import TaskResets
 
 #: |u_1| beyond this [m/s^2] means the leader's controller has wound up
 #: (docs/model.md section 3: gains (18) with tau_1 < 1/3 under tight limits); the episode ends.
@@ -49,11 +49,11 @@ class PlatoonTask(TaskResets):
         # configs at other addresses (the scenario cache's keys are their ids)
         return {**self.__dict__, "_arguments": (-1, ()), "_obs_pool": BufferPool(), "_published_links": None,
                 "_published_link_parameters": None, "_row_views": (-1, None, None), "_scenario_cache": {},
-                "_one_group": None}
+                "_config_choices": None, "_one_group": None}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self._one_group = one_group(self.config)
+        self._index_choices()
         rows = np.flatnonzero(self._has_generator)
         if rows.size:
             self._handles[rows] = generator_handles(self._generators_of(rows))
@@ -102,7 +102,7 @@ class PlatoonTask(TaskResets):
         self._warned_leader_zero = False
         self._scenario_cache: dict[tuple, Any] = {}  # a choice's cache key -> Disturbance
         self._single_config = row_configs is None or all(c is config for c in configs)
-        self._one_group = one_group(config)
+        self._index_choices()
         self._arguments: tuple = (-1, ())  # (batch layout version, kernel arguments)
         #: the compiled step for this batch's size (threads pay off for large batches)
         self._step = kernel.step_parallel if n_platoons >= kernel.PARALLEL_ROWS else kernel.step

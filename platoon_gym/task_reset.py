@@ -70,11 +70,7 @@ class TaskResets:
         TaskConfig.draws_only_compiled); else None."""
         if len(groups) != 1 or rows.size >= reset_kernel.PARALLEL_RESETS or not groups[0][0].draws_only_compiled:
             return None
-        name, _, key = choice = groups[0][1]
-        cached = self._scenario_cache.get(key)
-        if cached is not None or draws_from_generator(name):
-            return cached
-        return self._scenarios(choice, rows)
+        return self._compiled_scenario(groups[0][1], rows)
 
     def _reset_compiled(self, rows: np.ndarray, index: np.ndarray | slice, cfg: TaskConfig, disturbance: Disturbance,
                         obs: np.ndarray) -> None:  # fmt: skip
@@ -151,7 +147,7 @@ class TaskResets:
         for k, (row, option) in enumerate(zip(rows.tolist(), options)):
             cfg = self.row_configs[row]
             if option is None:
-                choice = (cfg.scenario, cfg.scenario_params, ("config", id(cfg)))
+                choice = self._config_choices[id(cfg)]
             else:
                 if id(option) not in checked:
                     scenario, scenario_params = check_reset_options(option)
@@ -177,16 +173,32 @@ class TaskResets:
     def _scenarios(self, choice: tuple, rows: np.ndarray) -> Disturbance | list[Disturbance]:
         """The disturbance of each of ``rows``' episodes: drawn from each row's generator,
         or one for all, compiled once for a scenario that draws nothing."""
+        compiled = self._compiled_scenario(choice, rows)
+        if compiled is not None:
+            return compiled
+        name, parameters, _ = choice
+        return [make_scenario(name, dict(parameters), rng) for rng in self._generators_of(rows)]
+
+    def _compiled_scenario(self, choice: tuple, rows: np.ndarray) -> Disturbance | None:
+        """The one disturbance of a scenario that draws nothing, compiled once (kept by the
+        choice's cache key); None for a scenario that draws."""
         name, parameters, key = choice
         cached = self._scenario_cache.get(key)  # only scenarios that draw nothing are kept
-        if cached is not None:
+        if cached is not None or draws_from_generator(name):
             return cached
-        if draws_from_generator(name):
-            return [make_scenario(name, dict(parameters), rng) for rng in self._generators_of(rows)]
         if len(self._scenario_cache) >= _SCENARIO_CACHE_SIZE:
             self._scenario_cache.clear()
         self._scenario_cache[key] = compiled = make_scenario(name, dict(parameters), self._generator_of_row[rows[0]])
         return compiled
+
+    def _index_choices(self) -> None:
+        """Each config's own scenario choice, one tuple per config, so that _groups puts the
+        rows of a config without options in one group (it tells choices apart by identity),
+        and _groups' one group of every row. Rebuilt after unpickling: the cache keys are the
+        configs' ids."""
+        configs = {id(c): c for c in (self.config, *self.row_configs)}
+        self._config_choices = {key: (c.scenario, c.scenario_params, ("config", key)) for key, c in configs.items()}
+        self._one_group = (self.config, self._config_choices[id(self.config)], None)
 
     def _warn_if_leader_non_minimum_phase(self, gains: np.ndarray, tau: float, h: float) -> None:
         gains, tau, h = LeaderGains(*gains.tolist()), float(tau), float(h)
@@ -202,8 +214,3 @@ class TaskResets:
                 "section 3).",
                 stacklevel=6,
             )
-
-
-def one_group(config: TaskConfig) -> tuple:
-    """PlatoonTask._groups' one group where every row has ``config`` and its scenario."""
-    return config, (config.scenario, config.scenario_params, ("config", id(config))), None

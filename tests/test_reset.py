@@ -2,6 +2,8 @@
 group by group, with its draws in Python between the compiled calls: the same blocks, the
 same generators' states after, the same steps."""
 
+import pickle
+
 import numpy as np
 import pytest
 
@@ -84,3 +86,15 @@ def test_a_reset_that_draws_in_python_goes_group_by_group(monkeypatch):
     assert calls == []
     task.reset_rows(np.array([0, 1]), None)
     assert calls == [1]
+
+
+def test_rows_of_one_config_without_options_reset_as_one_group():
+    """_groups tells choices apart by identity: each config's rows share one choice, so a
+    batch of two configs resets in two groups, not one per row."""
+    configs = [make_task_config(**HETEROGENEOUS), make_task_config(**{**HETEROGENEOUS, "duration": 10.0})]
+    task = PlatoonTask(configs[0], 6, row_configs=[configs[k % 2] for k in range(6)])
+    groups = task._groups(np.arange(6), None)
+    assert [(cfg is configs[0], members.tolist()) for cfg, _, members in groups] == [(True, [0, 2, 4]),
+                                                                                      (False, [1, 3, 5])]
+    copy = pickle.loads(pickle.dumps(task))  # the choices are rebuilt for the copy's configs
+    assert [members.tolist() for _, _, members in copy._groups(np.arange(6), [None] * 6)] == [[0, 2, 4], [1, 3, 5]]
