@@ -200,15 +200,25 @@ def main(argv: list[str] | None = None) -> None:
         rows.append((name, f"{value:,.0f} {unit}" + (f" ({note})" if note else ""), shown))
         print(f"  {name}: {value:,.0f} {unit} {shown}", file=sys.stderr, flush=True)
 
+    def side_by_side(*runs: Callable[[], tuple[float, float]]) -> list[list[tuple[float, float]]]:
+        """``repeats`` rounds of each run in turn: rounds[k][j] is run j's (rate, second number)
+        in round k. A shared machine's speed drifts over minutes (twofold in one run of the
+        link-parameter round's machine), so a ratio is only taken of runs of one round."""
+        return [[run() for run in runs] for _ in range(repeats)]
+
+    def ratio_of(rounds: list[list[tuple[float, float]]], j: int, i: int = 0) -> float:
+        """The median over rounds of run j's rate over run i's."""
+        return statistics.median(r[j][0] / r[i][0] for r in rounds)
+
+    def median_of(rounds: list[list[tuple[float, float]]], j: int, part: int = 0) -> float:
+        return statistics.median(r[j][part] for r in rounds)
+
     def paired(reference: Callable[[], tuple[float, float]],
                measured: Callable[[], tuple[float, float]]) -> tuple[float, float, float, float]:  # fmt: skip
-        """(reference's rate, the rate, their ratio, the measured run's second number): medians
-        over ``repeats`` rounds of the reference run then the measured one, the ratio each
-        round's. A shared machine's speed drifts over minutes (twofold in one run of the
-        link-parameter round's machine), so a ratio is only taken of two runs side by side."""
-        rounds = [(reference()[0], *measured()) for _ in range(repeats)]
-        return (statistics.median(r[0] for r in rounds), statistics.median(r[1] for r in rounds),
-                statistics.median(r[1] / r[0] for r in rounds), statistics.median(r[2] for r in rounds))
+        """(reference's rate, the rate, their ratio, the measured run's second number) of
+        :func:`side_by_side` rounds of the two."""
+        rounds = side_by_side(reference, measured)
+        return median_of(rounds, 0), median_of(rounds, 1), ratio_of(rounds, 1), median_of(rounds, 1, 1)
 
     import numba
 
@@ -230,13 +240,13 @@ def main(argv: list[str] | None = None) -> None:
     add("CartPole-v1 vector env, N = 4096, random actions, its autoresets", cart_vec, "env-steps/s")
     add("platoon vector env, N = 4096 x 10, random actions, autoresets", rate, "truck-steps/s", ratio,
         f"{ends:.0f} episode ends a step")
-    _, rate, ratio, ends = paired(cart_vector, platoon_vector(static))
-    add("platoon vector env, N = 4096 x 10, static feedback's actions, autoresets", rate, "truck-steps/s", ratio,
-        f"{ends:.1f} episode ends a step")
-    _, rate, of_ideal, _ = paired(platoon_vector(static), platoon_vector(static, **DEGRADED_V2V))
-    _, _, ratio, _ = paired(cart_vector, platoon_vector(static, **DEGRADED_V2V))
+    # CartPole, ideal V2V, degraded V2V: each round all three, so that both ratios are of one round's runs
+    rounds = side_by_side(cart_vector, platoon_vector(static), platoon_vector(static, **DEGRADED_V2V))
+    add("platoon vector env, N = 4096 x 10, static feedback's actions, autoresets", median_of(rounds, 1),
+        "truck-steps/s", ratio_of(rounds, 1), f"{median_of(rounds, 1, 1):.1f} episode ends a step")
     add("platoon vector env, N = 4096 x 10, static feedback's actions, autoresets, 0.2 s V2V delay, 30 % burst "
-        "loss, sensor noise", rate, "truck-steps/s", ratio, f"{of_ideal:.2f}x of ideal V2V")
+        "loss, sensor noise", median_of(rounds, 2), "truck-steps/s", ratio_of(rounds, 2),
+        f"{ratio_of(rounds, 2, 1):.2f}x of ideal V2V")
 
     def cart_single() -> tuple[float, float]:
         return single_env_rate(lambda: gym.make("CartPole-v1"), steps)
