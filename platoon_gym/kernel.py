@@ -27,7 +27,7 @@ import math
 import numpy as np
 from numba import prange
 
-from platoon_gym import comm, dynamics, rewards, schema
+from platoon_gym import block_table, comm, dynamics, rewards, schema
 from platoon_gym._jit import inline, jit, parallel_jit
 from platoon_gym.actions import action_to_command
 from platoon_gym.scenarios import disturbance_at
@@ -336,16 +336,17 @@ def _finite(actions):
 
 
 @jit
-def step(actions, base_actions, previous, state, in_place, obs, use_base, memory, messages,
-         trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps, scores,
-         flags, agent_terms, follower_obs, dt, mode, bound):  # fmt: skip
+def step(actions, base_actions, previous, state, in_place, obs, use_base, block_addresses, block_shapes, dt, mode,
+         bound):  # fmt: skip
     """One control period of every active row (see the module docstring); inactive
     rows keep their state. Writes ``obs`` (float32) for every row and, if asked,
-    ``follower_obs``. ``in_place``: ``previous`` is ``state``. The arguments after
-    ``obs`` change only when the batch's layout does (callers keep them as a
-    tuple). Returns False, changing nothing, if an action is not finite."""
+    ``follower_obs``. ``in_place``: ``previous`` is ``state``. The batch's blocks,
+    which change only when its layout does, come as a :func:`platoon_gym.block_table.block_table`
+    (block_table.BLOCKS names them). Returns False, changing nothing, if an action is not finite."""
     if not _finite(actions):
         return False
+    (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps,
+     scores, flags, agent_terms, follower_obs) = block_table.unpack(block_addresses, block_shapes)  # fmt: skip
     n_rows = state.shape[1]
     for lo in range(0, n_rows, CHUNK):
         _chunk_inlined(lo, min(lo + CHUNK, n_rows), actions, base_actions, previous, state, in_place, obs,
@@ -356,13 +357,14 @@ def step(actions, base_actions, previous, state, in_place, obs, use_base, memory
 
 
 @parallel_jit
-def step_parallel(actions, base_actions, previous, state, in_place, obs, use_base, memory,
-                  messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights,
-                  n_steps, scores, flags, agent_terms, follower_obs, dt, mode, bound):  # fmt: skip
+def step_parallel(actions, base_actions, previous, state, in_place, obs, use_base, block_addresses, block_shapes, dt,
+                  mode, bound):  # fmt: skip
     """:func:`step` with the chunks shared among numba's threads (NUMBA_NUM_THREADS): rows
     are independent, so it gives the same bits; it pays off from PARALLEL_ROWS rows on."""
     if not _finite(actions):
         return False
+    (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps,
+     scores, flags, agent_terms, follower_obs) = block_table.unpack(block_addresses, block_shapes)  # fmt: skip
     n_rows = state.shape[1]
     for chunk in prange((n_rows + CHUNK - 1) // CHUNK):
         _chunk_called(chunk * CHUNK, min(chunk * CHUNK + CHUNK, n_rows), actions, base_actions, previous, state,

@@ -17,6 +17,7 @@ import numpy as np
 
 from platoon_gym import kernel
 from platoon_gym.batch import PlatoonBatch
+from platoon_gym.block_table import block_table
 from platoon_gym.buffers import BufferPool
 from platoon_gym.config import TaskConfig
 from platoon_gym.draws import HANDLE_COLUMNS, generator_handles
@@ -47,7 +48,7 @@ class PlatoonTask(TaskResets):
     def __getstate__(self) -> dict:
         # a copy holds arrays of its own, generators at other addresses (read in __setstate__), and
         # configs at other addresses (the scenario cache's keys are their ids)
-        return {**self.__dict__, "_arguments": (-1, ()), "_obs_pool": BufferPool(), "_published_links": None,
+        return {**self.__dict__, "_arguments": (-1, (), ()), "_obs_pool": BufferPool(), "_published_links": None,
                 "_published_link_parameters": None, "_row_views": (-1, None, None), "_scenario_cache": {},
                 "_config_choices": None, "_one_group": None}
 
@@ -103,7 +104,7 @@ class PlatoonTask(TaskResets):
         self._scenario_cache: dict[tuple, Any] = {}  # a choice's cache key -> Disturbance
         self._single_config = row_configs is None or all(c is config for c in configs)
         self._index_choices()
-        self._arguments: tuple = (-1, ())  # (batch layout version, kernel arguments)
+        self._arguments: tuple = (-1, (), ())  # see _kernel_arguments
         #: the compiled step for this batch's size (threads pay off for large batches)
         self._step = kernel.step_parallel if n_platoons >= kernel.PARALLEL_ROWS else kernel.step
         self._obs_pool = BufferPool()
@@ -143,14 +144,15 @@ class PlatoonTask(TaskResets):
         self.last_obs = obs
 
     def _kernel_arguments(self) -> tuple:
-        """(layout version, the arguments of kernel.step after ``obs``), rebuilt when
-        the batch's layout has changed."""
+        """(layout version, the arguments of kernel.step after ``obs``, the blocks their table
+        points to, kept alive with it), rebuilt when the batch's layout has changed."""
         b = self.batch
         if self._arguments[0] != b.layout_version:
-            self._arguments = (b.layout_version, (
-                self.follower_policy is not None, b.memory, b.messages, b.trucks, b.platoon, b.counters, b.leader, b.w_table,
-                b.w_count, b.switch_times, self.controlled, self.weights, self.n_steps, self.scores,
-                self.flags, self.agent_terms, self.follower_obs, b.dt, b.mode, LEADER_DIVERGENCE_BOUND))  # fmt: skip
+            blocks = (b.memory, b.messages, b.trucks, b.platoon, b.counters, b.leader, b.w_table, b.w_count,
+                      b.switch_times, self.controlled, self.weights, self.n_steps, self.scores, self.flags,
+                      self.agent_terms, self.follower_obs)  # fmt: skip
+            self._arguments = (b.layout_version, (self.follower_policy is not None, *block_table(blocks), b.dt, b.mode,
+                                                  LEADER_DIVERGENCE_BOUND), blocks)  # fmt: skip
         return self._arguments
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
