@@ -6,8 +6,8 @@ Storage, batch first, in blocks whose rows the schema names:
 * ``state`` (STATE_FIELDS, batch, trucks): position, gap, spacing error,
   speed, acceleration, commanded and applied input;
 * ``memory`` (the leading MEMORY_ROWS the batch needs, batch, trucks): the
-  acceleration at the start of the last step and 1 - exp(-dt/tau); with noisy
-  sensors, this instant's sensor noise; with links that delay or lose, each
+  acceleration at the start of the last step and 1 - exp(-dt/tau); with links
+  that delay or lose, each
   link's delay in steps and transition probabilities, the V2V message each
   follower holds and its link's state (:mod:`platoon_gym.comm`,
   :func:`platoon_gym.schema.memory_rows`);
@@ -71,11 +71,11 @@ class PlatoonBatch:
     """State and parameters of ``n_platoons`` platoons of ``n_trucks`` trucks."""
 
     def __init__(self, n_platoons: int, n_trucks: int, dt: float, leader_saturation: str = "total",
-                 message_depth: int = 1, noisy: bool = True, links: bool = True,
+                 message_depth: int = 1, links: bool = True,
                  link_parameters: np.ndarray | None = None) -> None:
-        """``noisy``, ``links``: whether a row may have noisy sensors, or links that delay or
-        lose messages (``message_depth`` messages deep); without them the batch holds none of
-        their memory rows, and a reset of a row that needs them raises ValueError.
+        """``links``: whether a row may have links that delay or lose messages (``message_depth``
+        messages deep); without, the batch holds none of their memory rows, and a reset of a
+        row that needs them raises ValueError.
         ``link_parameters``: (LINK_PARAMETER_NAMES, n_trucks), the links' parameters of
         every row (for ideal links only; a reset of a row with other values raises
         ValueError); None: each row's own, in the parameter block."""
@@ -84,7 +84,7 @@ class PlatoonBatch:
         self.leader_saturation = leader_saturation
         self.mode = dynamics.LEADER_SATURATION_CODES[leader_saturation]
         self.state = np.zeros((len(STATE_FIELD_NAMES), *shape))
-        self.memory = np.zeros((memory_rows(noisy, links), *shape))
+        self.memory = np.zeros((memory_rows(links), *shape))
         self.messages = np.zeros((int(message_depth) if links else 0, len(SENT), *shape))
         if link_parameters is not None:
             if links:

@@ -64,7 +64,6 @@ _COMMAND = schema.STATE_FIELD_NAMES.index("u_commanded")
 _LEADER_COMMAND = schema.PLATOON_FIELDS.index("leader_command")
 _LOSS_MODEL = schema.PLATOON_FIELDS.index("loss_model")
 NOISE_STD = _NOISE_STD = tuple(schema.PLATOON_FIELDS.index(f"noise_{q}") for q in schema.NOISY_MEASUREMENTS)
-_NOISE = tuple(schema.MEMORY_ROWS.index(f"noise_{q}") for q in schema.NOISY_MEASUREMENTS)
 _TAU, _U_MIN, _DELAY, _LOSS, _BURST = (schema.TRUCK_PARAMETER_NAMES.index(name)
                                        for name in ("tau", "u_min", "v2v_delay", "v2v_loss", "v2v_burst_length"))
 _SENT_ACC, _SENT_COMMAND = (schema.SENT.index(name) for name in ("acceleration", "command"))
@@ -74,8 +73,8 @@ _HELD_ACC, _HELD_COMMAND, _HELD_AGE, _LINK_BAD, _DELIVERED = (
 #: Rows of ``memory`` derived from the parameters at reset.
 _DELAY_STEPS, _GOOD_TO_BAD, _BAD_TO_GOOD = (schema.MEMORY_ROWS.index(name)
                                             for name in ("delay_steps", "p_good_to_bad", "p_bad_to_good"))
-#: A memory block of at least these many rows holds the noise rows, and all rows (the links').
-_WITH_NOISE, _WITH_LINKS = schema.memory_rows(True, False), schema.memory_rows(True, True)
+#: A memory block of these many rows holds the links' rows.
+_WITH_LINKS = schema.memory_rows(True)
 _GILBERT_ELLIOTT = schema.LOSS_MODELS.index("gilbert_elliott")
 #: A delay within this fraction of a period of a whole number of periods counts as that number.
 DELAY_TOLERANCE = 1e-9
@@ -208,23 +207,17 @@ def start_row(messages, memory, parameters, platoon, b, dt, loss_model, noise_st
     Returns 1 where the row's V2V is ideal (no follower's link delays or loses), which
     lets the step skip the history (:func:`relays`), 0 where it is not, and -1 where the
     row needs rows the memory block lacks (schema.memory_rows: a link that delays or
-    loses, or a noisy sensor): the row is then set up as ideal and exact, so that nothing
-    reads or writes the missing rows, and the caller raises."""
-    has_noise, has_links = memory.shape[0] >= _WITH_NOISE, memory.shape[0] >= _WITH_LINKS
+    loses): the row is then set up as ideal, so that nothing reads or writes the missing
+    rows, and the caller raises."""
+    has_links = memory.shape[0] >= _WITH_LINKS
     platoon[_LOSS_MODEL, b] = loss_model
-    fits = True
     for q in range(len(_NOISE_STD)):
-        if noise_std[q] > 0.0 and not has_noise:
-            fits = False
-        platoon[_NOISE_STD[q], b] = noise_std[q] if has_noise else 0.0
+        platoon[_NOISE_STD[q], b] = noise_std[q]
     ideal = True
     for i in range(parameters.shape[1]):
         d = delay_steps(parameters[_DELAY, i], dt)
         if i >= 1 and (d > 0 or parameters[_LOSS, i] > 0.0):
             ideal = False
-        if has_noise:
-            for q in range(len(_NOISE)):
-                memory[_NOISE[q], b, i] = 0.0
         if has_links:
             fail, recover = link_transitions(parameters[_LOSS, i], parameters[_BURST, i], loss_model)
             memory[_DELAY_STEPS, b, i], memory[_GOOD_TO_BAD, b, i], memory[_BAD_TO_GOOD, b, i] = d, fail, recover
@@ -235,16 +228,15 @@ def start_row(messages, memory, parameters, platoon, b, dt, loss_model, noise_st
             memory[_HELD_AGE, b, i] = d if i >= 1 else 0.0  # the leader receives nothing: delivered, age 0, always
             memory[_LINK_BAD, b, i], memory[_DELIVERED, b, i] = 0.0, 1.0
     if not ideal and not has_links:
-        fits = False
-    if not fits:
         return -1
     return 1 if ideal else 0
 
 
 @inline
-def relays(state, memory, messages, trucks, platoon, streams, draws, ideal, b, k, first):
+def relays(state, memory, messages, trucks, platoon, streams, draws, ideal, b, k, first, noise):
     """This instant's V2V and sensing of row b (step k): :func:`broadcast` and :func:`deliver`,
-    or where the row's V2V is ideal only the sensors' draws: each follower then holds its
+    or where the row's V2V is ideal only the sensors' draws (into ``noise``, (NOISY_MEASUREMENTS,
+    trucks), which :func:`noise_of` reads): each follower then holds its
     predecessor's message of this instant, which :func:`received_ideal` reads from the state, so the
     history and the held rows are neither written nor read (about a fifth of the rows the
     step touches per truck)."""
@@ -252,11 +244,11 @@ def relays(state, memory, messages, trucks, platoon, streams, draws, ideal, b, k
         if draws and is_noisy(platoon, b):
             stream = np.uint64(streams[b])  # kept in a register over the row's trucks
             for i in range(1, memory.shape[2]):
-                stream = _draw_noise(memory, platoon, stream, b, i)
+                stream = _draw_noise(noise, platoon, stream, b, i)
             streams[b] = np.int64(stream)
     else:
         broadcast(state, platoon, messages, b, k)
-        deliver(messages, memory, trucks, platoon, streams, draws, b, k, first)
+        deliver(messages, memory, trucks, platoon, streams, draws, b, k, first, noise)
 
 
 @inline
@@ -271,7 +263,7 @@ def broadcast(state, platoon, messages, b, k):
 
 
 @inline
-def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
+def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first, noise):
     """At step k, each follower of row b takes the message sent d_i steps ago unless
     its link loses it, and its sensors draw this instant's noise. ``first``: the
     reset's instant, where the link takes its stationary state and nothing is lost."""
@@ -302,17 +294,17 @@ def deliver(messages, memory, trucks, platoon, streams, draws, b, k, first):
         else:
             memory[_HELD_AGE, b, i] += 1.0
         if noisy:
-            stream = _draw_noise(memory, platoon, stream, b, i)
+            stream = _draw_noise(noise, platoon, stream, b, i)
     streams[b] = np.int64(stream)
 
 
 @inline
-def _draw_noise(memory, platoon, stream, b, i):
-    """This instant's sensor errors of follower i of row b, drawn from the row's stream
-    state ``stream`` (uint64); returns the advanced state."""
-    for q in range(len(_NOISE)):
+def _draw_noise(noise, platoon, stream, b, i):
+    """This instant's sensor errors of follower i of row b into ``noise[:, i]``, drawn from the
+    row's stream state ``stream`` (uint64); returns the advanced state."""
+    for q in range(len(_NOISE_STD)):
         value, stream = standard_normal(stream)
-        memory[_NOISE[q], b, i] = platoon[_NOISE_STD[q], b] * value
+        noise[q, i] = platoon[_NOISE_STD[q], b] * value
     return stream
 
 
@@ -341,9 +333,10 @@ def leader_command(platoon, b):
 
 
 @inline
-def noise(memory, b, i, q):
-    """This instant's sensor error of follower i's quantity q (index in NOISY_MEASUREMENTS)."""
-    return memory[_NOISE[q], b, i]
+def noise_of(noise, i, q):
+    """This instant's sensor error of follower i's quantity q (index in NOISY_MEASUREMENTS), of
+    the row whose :func:`relays` drew ``noise``."""
+    return noise[q, i]
 
 
 @inline

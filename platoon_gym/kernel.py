@@ -225,13 +225,13 @@ def _measured(state, b, i, quantity):
 
 
 @inline
-def _sensor_error(memory, trucks, b, i, quantity):
+def _sensor_error(noise, trucks, b, i, quantity):
     """This instant's error of follower i's reading of a measured quantity (the spacing
     error's follows from the noisy gap and speed, platoon_gym.comm)."""
     if quantity == _MEASURED_ERROR:
-        return comm.noise(memory, b, i, _GAP_NOISE) - trucks[H, b, i] * comm.noise(memory, b, i, _SPEED_NOISE)
+        return comm.noise_of(noise, i, _GAP_NOISE) - trucks[H, b, i] * comm.noise_of(noise, i, _SPEED_NOISE)
     if _NOISE_OF[quantity] >= 0:
-        return comm.noise(memory, b, i, _NOISE_OF[quantity])
+        return comm.noise_of(noise, i, _NOISE_OF[quantity])
     return 0.0
 
 
@@ -244,7 +244,7 @@ def _column_expression(source: int, field: int, noisy: bool) -> str:
         else:
             value = f"state[{_MEASURED_ROW[field]}, b, i]"
         if noisy and (field == _MEASURED_ERROR or _NOISE_OF[field] >= 0):
-            value = f"{value} + _sensor_error(memory, trucks, b, i, {field})"
+            value = f"{value} + _sensor_error(noise, trucks, b, i, {field})"
         return value
     if source == _RECEIVED:
         return f"message[{field}]"
@@ -257,7 +257,8 @@ def _observe_followers_source() -> str:
     schema.OBSERVATION_COLUMNS, its source and field written in as literals. (Looping over
     the table, even unrolled, and testing the cases inside the loop cost 3.4x the rest of
     the step: numba kept them as run-time branches and lookups.)"""
-    lines = ["def _observe_followers(out, b, controlled, every_follower, state, memory, trucks, platoon, noisy, ideal, dt):",
+    lines = ["def _observe_followers(out, b, controlled, every_follower, state, memory, trucks, platoon, noisy, ideal, dt,",
+             "                       noise):",
              '    """Row j of out[b] for follower controlled[b, j] of row b (``every_follower``: j + 1): the columns',
              '    of schema.OBSERVATION_COLUMNS."""',
              "    leader_command = comm.leader_command(platoon, b)"]
@@ -280,25 +281,32 @@ _observe_followers = inline(_observe_followers)  # noqa: F821
 
 
 @inline
-def observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
+def observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, previous_obs, follower_obs,
             write_follower_obs, dt, first):  # fmt: skip
-    """Messages, sensor readings and observation of each row in ``rows`` (``first``: just reset)."""
+    """Messages, sensor readings and observation of each row in ``rows`` (``first``: just reset).
+    A frozen row (counters[ACTIVE] 0) sees what it saw at its last step: its row of
+    ``previous_obs``, and its ``follower_obs`` as they are."""
     streams = counters[STREAM]  # a view, made once: views made per row (this and controlled[b]) cost 7 % of the step
+    # this instant's sensor errors of one row at a time, drawn by comm.relays and read right after
+    noise = np.zeros((len(comm.NOISE_STD), state.shape[2]))
     for b in rows:
+        if not (first or counters[ACTIVE, b]):
+            obs[b] = previous_obs[b]
+            continue
         ideal, draws = counters[IDEAL_V2V, b] == 1, counters[DRAWS, b] == 1
-        if first or counters[ACTIVE, b]:
-            comm.relays(state, memory, messages, trucks, platoon, streams, draws, ideal, b,
-                        counters[STEP_COUNT, b], first)  # fmt: skip
+        comm.relays(state, memory, messages, trucks, platoon, streams, draws, ideal, b, counters[STEP_COUNT, b], first,
+                    noise)  # fmt: skip
         noisy = draws and comm.is_noisy(platoon, b)  # exact sensors add nothing, not + 0.0: -0.0 stays
-        _observe_followers(obs, b, controlled, False, state, memory, trucks, platoon, noisy, ideal, dt)
+        _observe_followers(obs, b, controlled, False, state, memory, trucks, platoon, noisy, ideal, dt, noise)
         if write_follower_obs:  # what the baseline followers of ego mode read
-            _observe_followers(follower_obs, b, controlled, True, state, memory, trucks, platoon, noisy, ideal, dt)
+            _observe_followers(follower_obs, b, controlled, True, state, memory, trucks, platoon, noisy, ideal, dt,
+                               noise)  # fmt: skip
 
 
 # --- entry points ------------------------------------------------------------------------------
 
 
-def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, use_base, memory,
+def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, previous_obs, use_base, memory,
            messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights,
            n_steps, scores, flags, agent_terms, follower_obs, scalars):  # fmt: skip
     """Every phase of the step for the rows lo..hi, which stay in cache meanwhile. The
@@ -315,8 +323,8 @@ def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, use_ba
              commands, dt, mode, in_place)  # fmt: skip
     _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_steps, dt, bound, scores, flags,
              agent_terms, write_agent_terms, sums)  # fmt: skip
-    observe(range(lo, hi), state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs, use_base,
-            dt, False)  # fmt: skip
+    observe(range(lo, hi), state, memory, messages, trucks, platoon, counters, controlled, obs, previous_obs,
+            follower_obs, use_base, dt, False)  # fmt: skip
 
 
 # One chunk's code, compiled twice: inlined into the one-thread step (a compiled call with
@@ -336,11 +344,11 @@ def _finite(actions):
 
 
 @jit
-def step(actions, base_actions, previous, state, in_place, obs, use_base, block_addresses, block_shapes, dt, mode,
-         bound):  # fmt: skip
+def step(actions, base_actions, previous, state, in_place, obs, previous_obs, use_base, block_addresses, block_shapes,
+         dt, mode, bound):  # fmt: skip
     """One control period of every active row (see the module docstring); inactive
-    rows keep their state. Writes ``obs`` (float32) for every row and, if asked,
-    ``follower_obs``. ``in_place``: ``previous`` is ``state``. The batch's blocks,
+    rows keep their state, and their row of ``previous_obs`` (the last step's observation)
+    is copied. Writes ``obs`` (float32) for every row and, if asked, ``follower_obs``. ``in_place``: ``previous`` is ``state``. The batch's blocks,
     which change only when its layout does, come as a :func:`platoon_gym.block_table.block_table`
     (block_table.BLOCKS names them). Returns False, changing nothing, if an action is not finite."""
     if not _finite(actions):
@@ -350,15 +358,15 @@ def step(actions, base_actions, previous, state, in_place, obs, use_base, block_
     n_rows = state.shape[1]
     for lo in range(0, n_rows, CHUNK):
         _chunk_inlined(lo, min(lo + CHUNK, n_rows), actions, base_actions, previous, state, in_place, obs,
-                       use_base, memory, messages, trucks, platoon, counters, leader, w_table, w_count,
+                       previous_obs, use_base, memory, messages, trucks, platoon, counters, leader, w_table, w_count,
                        switch_times, controlled, weights, n_steps, scores, flags, agent_terms, follower_obs,
                        (dt, mode, bound))  # fmt: skip
     return True
 
 
 @parallel_jit
-def step_parallel(actions, base_actions, previous, state, in_place, obs, use_base, block_addresses, block_shapes, dt,
-                  mode, bound):  # fmt: skip
+def step_parallel(actions, base_actions, previous, state, in_place, obs, previous_obs, use_base, block_addresses,
+                  block_shapes, dt, mode, bound):  # fmt: skip
     """:func:`step` with the chunks shared among numba's threads (NUMBA_NUM_THREADS): rows
     are independent, so it gives the same bits; it pays off from PARALLEL_ROWS rows on."""
     if not _finite(actions):
@@ -368,7 +376,7 @@ def step_parallel(actions, base_actions, previous, state, in_place, obs, use_bas
     n_rows = state.shape[1]
     for chunk in prange((n_rows + CHUNK - 1) // CHUNK):
         _chunk_called(chunk * CHUNK, min(chunk * CHUNK + CHUNK, n_rows), actions, base_actions, previous, state,
-                      in_place, obs, use_base, memory, messages, trucks, platoon, counters,
+                      in_place, obs, previous_obs, use_base, memory, messages, trucks, platoon, counters,
                       leader,
                       w_table, w_count, switch_times, controlled, weights, n_steps, scores, flags,
                       agent_terms, follower_obs, (dt, mode, bound))  # fmt: skip

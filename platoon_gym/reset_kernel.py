@@ -94,8 +94,8 @@ def _start_rows(rows, values, gains, permutation_rows, v_ref, errors, loss_model
             counters[STREAM, b] = streams[k]
         has_params[b] = True
     if misfit.any():
-        raise ValueError("a row has links that delay or lose messages, or noisy sensors, but its batch was built "
-                         "without their memory rows: build it with PlatoonBatch(..., noisy=True, links=True)")
+        raise ValueError("a row has links that delay or lose messages, but its batch was built without their "
+                         "memory rows: build it with PlatoonBatch(..., links=True)")
     if other_links.any():
         raise ValueError("a row's links have other parameters than the link_parameters its batch holds for every "
                          "row: build the batch with link_parameters=None")
@@ -119,7 +119,7 @@ def first_observation(rows, state, memory, messages, trucks, platoon, counters, 
             flags[f, b] = False
         for f in range(scores.shape[0]):
             scores[f, b] = 0.0
-    observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
+    observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, obs, follower_obs,
             write_follower_obs, dt, True)  # fmt: skip
 
 

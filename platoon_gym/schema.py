@@ -194,32 +194,30 @@ RECEIVED: tuple[str, ...] = ("acceleration", "command", "tau", "u_min", "age")
 SENT: tuple[str, ...] = ("acceleration", "command")
 
 #: Rows of the ``memory`` block of a batch (platoon_gym.batch): what the step keeps per truck
-#: besides the state fields, in three groups. A batch holds only the leading groups its
-#: configs can use (:func:`memory_rows`), so an ideal, noise-free platoon keeps two rows, not fourteen.
+#: besides the state fields, in two groups. A batch holds the second only where its configs
+#: can use it (:func:`memory_rows`), so an ideal platoon keeps two rows, not ten.
 #:
 #: * every batch: the acceleration at the start of the last step (the jerk term), and
 #:   1 - exp(-dt/tau), from which the exact step's coefficients follow;
-#: * noisy sensors: this instant's sensor error of each NOISY_MEASUREMENTS quantity;
 #: * links that delay or lose (platoon_gym.comm): each receiving truck's delay in periods and
 #:   its link's transition probabilities, the message it holds and its age [periods], the
 #:   state of its link (1: in a loss burst) and whether this step's message arrived. What
 #:   each truck sent is in the batch's message history.
 #:
+#: The sensors' errors are drawn and read within one row's observation (platoon_gym.kernel.observe),
+#: so they live in a scratch array of that call, not here: as four rows of this block, they were
+#: written to memory and read back every step.
 #: The rows derived from the parameters live here, not beside them in ``trucks``: the
 #: parameter block is handed out in infos and copied when a reset changes it, these never are.
 MEMORY_EVERY_BATCH: tuple[str, ...] = ("acceleration_before", "one_minus_decay")
-MEMORY_NOISE: tuple[str, ...] = tuple(f"noise_{name}" for name in NOISY_MEASUREMENTS)
 MEMORY_LINKS: tuple[str, ...] = ("delay_steps", "p_good_to_bad", "p_bad_to_good", *(f"held_{name}" for name in SENT),
                                  "held_age", "link_bad", "delivered")
-MEMORY_ROWS: tuple[str, ...] = MEMORY_EVERY_BATCH + MEMORY_NOISE + MEMORY_LINKS
+MEMORY_ROWS: tuple[str, ...] = MEMORY_EVERY_BATCH + MEMORY_LINKS
 
 
-def memory_rows(noisy: bool, links: bool) -> int:
-    """How many leading MEMORY_ROWS a batch holds: the link rows where some link can delay
-    or lose (and the noise rows before them), else the noise rows where some sensor is noisy."""
-    if links:
-        return len(MEMORY_ROWS)
-    return len(MEMORY_EVERY_BATCH) + (len(MEMORY_NOISE) if noisy else 0)
+def memory_rows(links: bool) -> int:
+    """How many leading MEMORY_ROWS a batch holds: all where some link can delay or lose."""
+    return len(MEMORY_ROWS) if links else len(MEMORY_EVERY_BATCH)
 
 
 #: Where an observation column's value comes from.

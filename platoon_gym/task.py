@@ -77,7 +77,7 @@ class PlatoonTask(TaskResets):
         self._ideal_links = all(c.ideal_v2v for c in distinct)
         self.batch = PlatoonBatch(n_platoons, m, config.dt, config.platoon.leader_saturation,
                                   message_depth=1 + max(c.max_delay_steps for c in distinct),
-                                  noisy=any(c.sensor_noise_std.any() for c in distinct), links=not self._ideal_links,
+                                  links=not self._ideal_links,
                                   # (one platoon saves nothing by holding them once, and its info would copy each)
                                   link_parameters=_shared_link_parameters(distinct) if n_platoons > 1 else None)
         # the controlled followers' truck indices; int16 holds them all (n_trucks <= 1000)
@@ -138,7 +138,7 @@ class PlatoonTask(TaskResets):
         arguments = self._arguments
         if arguments[0] != b.layout_version:
             arguments = self._kernel_arguments()
-        if not self._step(actions, base, b.state, state, state is b.state, obs, *arguments[1]):
+        if not self._step(actions, base, b.state, state, state is b.state, obs, self.last_obs, *arguments[1]):
             _check_finite(actions)
         b.state = state
         self.last_obs = obs

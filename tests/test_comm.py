@@ -67,7 +67,7 @@ def test_the_ideal_link_shortcut_equals_the_message_history(noise):
     for shortcut in (True, False):
         env = PlatoonEnv(**HET, initial_spacing_error_std=0.3, sensor_noise=noise)
         old = env.task.batch  # an ideal platoon's batch holds no link rows: give it all of them
-        env.task.batch = PlatoonBatch(1, old.n_trucks, old.dt, old.leader_saturation, noisy=True, links=True)
+        env.task.batch = PlatoonBatch(1, old.n_trucks, old.dt, old.leader_saturation, links=True)
         obs, _ = env.reset(seed=9)
         batch = env.task.batch
         assert batch.counters[kernel.IDEAL_V2V, 0] == 1

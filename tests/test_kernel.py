@@ -280,28 +280,27 @@ def test_compiled_code_is_cached_where_numba_cache_dir_says(tmp_path):
     assert where["unset"] == os.path.join(os.path.dirname(kernel.__file__), "__pycache__")
 
 
-MEMORY_CASES = [  # (env kwargs, whether it holds the noise rows, the link rows)
-    ({}, False, False),
-    (dict(sensor_noise={"gap": 0.1}), True, False),
-    (dict(v2v_delay=0.2), True, True),  # the link rows follow the noise rows
-    (dict(v2v_loss=0.3, v2v_loss_model="gilbert_elliott", v2v_burst_length=3.0, sensor_noise={"speed": 0.1}), True, True),
+MEMORY_CASES = [  # (env kwargs, whether it holds the link rows)
+    ({}, False),
+    (dict(sensor_noise={"gap": 0.1}), False),  # the sensors' errors live in the step's scratch, not in memory
+    (dict(v2v_delay=0.2), True),
+    (dict(v2v_loss=0.3, v2v_loss_model="gilbert_elliott", v2v_burst_length=3.0, sensor_noise={"speed": 0.1}), True),
 ]  # fmt: skip
 
 
-@pytest.mark.parametrize("kwargs,noisy,links", MEMORY_CASES)
-def test_a_batch_holds_only_the_memory_rows_its_config_uses_and_steps_as_with_all(kwargs, noisy, links):
+@pytest.mark.parametrize("kwargs,links", MEMORY_CASES)
+def test_a_batch_holds_only_the_memory_rows_its_config_uses_and_steps_as_with_all(kwargs, links):
     from platoon_gym.batch import PlatoonBatch
     from platoon_gym.vector_env import PlatoonVectorEnv
 
     config = {**platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"], "duration": 2.0, **kwargs}  # autoresets
     sized, full = PlatoonVectorEnv(5, **config), PlatoonVectorEnv(5, **config)
     batch = sized.task.batch
-    assert batch.memory.shape[0] == schema.memory_rows(noisy, links)
-    assert batch.memory.shape[0] == 2 + 4 * noisy + 8 * links
+    assert batch.memory.shape[0] == schema.memory_rows(links)
+    assert batch.memory.shape[0] == 2 + 8 * links
     assert (batch.messages.shape[0] > 0) == links
     old = full.task.batch  # the same batch with every memory row and a deep history
-    full.task.batch = PlatoonBatch(5, old.n_trucks, old.dt, old.leader_saturation, message_depth=4, noisy=True,
-                                   links=True)  # fmt: skip
+    full.task.batch = PlatoonBatch(5, old.n_trucks, old.dt, old.leader_saturation, message_depth=4, links=True)
     outs = [env.reset(seed=7) for env in (sized, full)]
     rng = np.random.default_rng(0)
     for _ in range(45):
@@ -384,8 +383,8 @@ def test_a_reset_with_other_link_parameters_than_its_batch_holds_raises():
 
 
 def test_a_reset_that_needs_memory_rows_its_batch_lacks_raises():
-    """A batch built without link or noise rows refuses a row whose links delay or whose
-    sensors are noisy, rather than writing past its memory block."""
+    """A batch built without link rows refuses a row whose links delay, rather than writing
+    past its memory block; noisy sensors need no rows of it."""
     from platoon_gym.batch import PlatoonBatch
     from platoon_gym.params import realise_rows
     from platoon_gym.scenarios import make_scenario
@@ -400,7 +399,28 @@ def test_a_reset_that_needs_memory_rows_its_batch_lacks_raises():
         batch.set_rows(*start)
     assert batch.counters[kernel.IDEAL_V2V, 0] == 1  # so that no step touches the missing rows
     exact = realise_rows(PlatoonEnv(**platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"]).config.platoon, [rng])
-    batch = PlatoonBatch(1, config.platoon.n_trucks, config.dt, noisy=False, links=False)
-    with pytest.raises(ValueError, match="without their memory rows"):
-        batch.set_rows(np.zeros(1), exact, *start[2:], noise_std=np.array([0.0, 0.1, 0.0, 0.0]))
-    assert not batch.platoon[list(schema.PLATOON_FIELDS.index(f"noise_{q}") for q in schema.NOISY_MEASUREMENTS), 0].any()
+    batch = PlatoonBatch(1, config.platoon.n_trucks, config.dt, links=False)
+    batch.set_rows(np.zeros(1), exact, *start[2:], noise_std=np.array([0.0, 0.1, 0.0, 0.0]))
+    noise_std = batch.platoon[list(schema.PLATOON_FIELDS.index(f"noise_{q}") for q in schema.NOISY_MEASUREMENTS), 0]
+    np.testing.assert_array_equal(noise_std, [0.0, 0.1, 0.0, 0.0])
+
+
+def test_a_frozen_row_keeps_its_observation_while_the_others_step():
+    """batch_rollout freezes the rows whose episode ended: their state and observation
+    (sensor errors included, which are drawn anew only for rows that step) stay as they were."""
+    from platoon_gym.task import PlatoonTask
+
+    config = PlatoonEnv(**platoon_gym.ENV_IDS["PlatoonGym/Heterogeneous-v1"], v2v_delay=0.2, v2v_loss=0.2,
+                        sensor_noise={"gap": 0.1, "speed": 0.1}).config  # fmt: skip
+    task = PlatoonTask(config, n_platoons=3)
+    task.reset_rows(np.arange(3), [np.random.default_rng(k) for k in range(3)], None)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        task.advance(0.3 * rng.uniform(-1, 1, (3, task.n_controlled)))
+    task.batch.active[1] = 0
+    frozen_obs, frozen_state = task.last_obs.copy(), task.batch.state.copy()
+    for _ in range(5):
+        task.advance(0.3 * rng.uniform(-1, 1, (3, task.n_controlled)))
+        np.testing.assert_array_equal(task.last_obs[1], frozen_obs[1])
+        np.testing.assert_array_equal(task.batch.state[:, 1], frozen_state[:, 1])
+        assert not np.array_equal(task.last_obs[[0, 2]], frozen_obs[[0, 2]])
