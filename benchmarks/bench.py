@@ -281,13 +281,14 @@ def main(argv: list[str] | None = None) -> None:
         add(f"steps only (no episode ends in the window): vector env, N = {n} x 10", rate, "truck-steps/s", ratio)
     n_memory = 4096 if args.quick else 16384
     base, peak = peak_memory_mb(n_memory, 320)
+    # one decimal: the target is < 100 MB, and the peak is within 1 MB of it
     rows.append((f"peak memory, vector env N = {n_memory} x 10, random actions through autoresets",
-                 f"{peak:.0f} MB above a {base:.0f} MB interpreter", ""))  # fmt: skip
+                 f"{peak:.1f} MB above a {base:.0f} MB interpreter", ""))  # fmt: skip
     n_small = n_memory // 4  # the peak's two parts: what grows with N, and what does not
     per_platoon = (peak - peak_memory_mb(n_small, 320)[1]) / (n_memory - n_small)
     rows.append((f"narrower: that peak split into what grows with N (the slope between N = {n_small} and {n_memory}) "
                  "and what does not (the threaded code and its threads)",
-                 f"{per_platoon * n_memory:.0f} MB + {peak - per_platoon * n_memory:.0f} MB", ""))  # fmt: skip
+                 f"{per_platoon * n_memory:.1f} MB + {peak - per_platoon * n_memory:.1f} MB", ""))  # fmt: skip
 
     if not args.skip_ppo:
         import torch
