@@ -21,8 +21,8 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 #: Every module whose functions the compiled step inlines, and the compiled modules that inline
 #: them too (safety_filter.py predicts with dynamics.py's step).
 COMPILED_MODULES = ("schema.py", "leader.py", "draws.py", "block_table.py", "params.py", "actions.py", "dynamics.py",
-                    "scenarios.py", "comm.py", "energy.py", "rewards.py", "kernel.py", "reset_kernel.py", "safety_filter.py",
-                    "_jit.py")
+                    "scenarios.py", "comm.py", "energy.py", "rewards.py", "kernel.py", "reset_kernel.py",
+                    "safety_filter.py", "_jit.py")
 _SOURCES = tuple(os.path.join(_HERE, name) for name in COMPILED_MODULES)
 
 

@@ -7,9 +7,8 @@ Storage, batch first, in blocks whose rows the schema names:
   speed, acceleration, commanded and applied input;
 * ``memory`` (the leading MEMORY_ROWS the batch needs, batch, trucks): the
   acceleration at the start of the last step and 1 - exp(-dt/tau); with links
-  that delay or lose, each
-  link's delay in steps and transition probabilities, the V2V message each
-  follower holds and its link's state (:mod:`platoon_gym.comm`,
+  that delay or lose, each link's delay in steps and transition probabilities,
+  the V2V message each follower holds and its link's state (:mod:`platoon_gym.comm`,
   :func:`platoon_gym.schema.memory_rows`);
 * ``messages`` (depth, SENT, batch, trucks): the messages each truck sent over
   the last ``depth`` steps, a ring buffer as deep as the longest V2V delay needs

@@ -257,8 +257,8 @@ def _observe_followers_source() -> str:
     schema.OBSERVATION_COLUMNS, its source and field written in as literals. (Looping over
     the table, even unrolled, and testing the cases inside the loop cost 3.4x the rest of
     the step: numba kept them as run-time branches and lookups.)"""
-    lines = ["def _observe_followers(out, b, controlled, every_follower, state, memory, trucks, platoon, noisy, ideal, dt,",
-             "                       noise):",
+    lines = ["def _observe_followers(out, b, controlled, every_follower, state, memory, trucks, platoon, noisy, ideal,",
+             "                       dt, noise):",
              '    """Row j of out[b] for follower controlled[b, j] of row b (``every_follower``: j + 1): the columns',
              '    of schema.OBSERVATION_COLUMNS."""',
              "    leader_command = comm.leader_command(platoon, b)"]
@@ -348,9 +348,10 @@ def step(actions, base_actions, previous, state, in_place, obs, previous_obs, us
          dt, mode, bound):  # fmt: skip
     """One control period of every active row (see the module docstring); inactive
     rows keep their state, and their row of ``previous_obs`` (the last step's observation)
-    is copied. Writes ``obs`` (float32) for every row and, if asked, ``follower_obs``. ``in_place``: ``previous`` is ``state``. The batch's blocks,
-    which change only when its layout does, come as a :func:`platoon_gym.block_table.block_table`
-    (block_table.BLOCKS names them). Returns False, changing nothing, if an action is not finite."""
+    is copied. Writes ``obs`` (float32) for every row and, if asked, ``follower_obs``.
+    ``in_place``: ``previous`` is ``state``. The batch's blocks, which change only when its
+    layout does, come as a :func:`platoon_gym.block_table.block_table` (block_table.BLOCKS
+    names them). Returns False, changing nothing, if an action is not finite."""
     if not _finite(actions):
         return False
     (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps,

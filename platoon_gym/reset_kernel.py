@@ -119,6 +119,7 @@ def first_observation(rows, state, memory, messages, trucks, platoon, counters, 
             flags[f, b] = False
         for f in range(scores.shape[0]):
             scores[f, b] = 0.0
+    # (first: every row relays and observes anew, none copies a previous observation)
     observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, obs, follower_obs,
             write_follower_obs, dt, True)  # fmt: skip
 

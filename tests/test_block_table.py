@@ -32,18 +32,19 @@ def test_unpack_gives_the_same_arrays_with_write_access():
     kept = [a.copy() for a in arrays]
 
     @numba.njit
-    def first_and_shape(addresses, shapes):
+    def last_elements_then_write(addresses, shapes):
+        """Each unpacked block's last element; then writes one element of four blocks."""
         (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights,
          n_steps, scores, flags, agent_terms, follower_obs) = block_table.unpack(addresses, shapes)
-        firsts = np.array([memory.ravel()[-1], messages.ravel()[-1], trucks.ravel()[-1], platoon.ravel()[-1],
-                           counters.ravel()[-1], leader.ravel()[-1], w_table.ravel()[-1], w_count.ravel()[-1],
-                           switch_times.ravel()[-1], controlled.ravel()[-1], weights.ravel()[-1], n_steps.ravel()[-1],
-                           scores.ravel()[-1], flags.ravel()[-1], agent_terms.ravel()[-1], follower_obs.ravel()[-1]])
+        lasts = np.array([memory.ravel()[-1], messages.ravel()[-1], trucks.ravel()[-1], platoon.ravel()[-1],
+                          counters.ravel()[-1], leader.ravel()[-1], w_table.ravel()[-1], w_count.ravel()[-1],
+                          switch_times.ravel()[-1], controlled.ravel()[-1], weights.ravel()[-1], n_steps.ravel()[-1],
+                          scores.ravel()[-1], flags.ravel()[-1], agent_terms.ravel()[-1], follower_obs.ravel()[-1]])
         memory[0, 0, 0], flags[0, 0], controlled[0, 0], counters[0, 0] = 7.5, True, -3, 1 << 40
-        return firsts
+        return lasts
 
-    firsts = first_and_shape(addresses, shapes)
-    np.testing.assert_array_equal(firsts, [float(a.ravel()[-1]) for a in kept])
+    lasts = last_elements_then_write(addresses, shapes)
+    np.testing.assert_array_equal(lasts, [float(a.ravel()[-1]) for a in kept])
     assert arrays[0][0, 0, 0] == 7.5 and arrays[BLOCK_NAMES.index("flags")][0, 0]
     assert arrays[BLOCK_NAMES.index("controlled")][0, 0] == -3
     assert arrays[BLOCK_NAMES.index("counters")][0, 0] == 1 << 40
