@@ -21,7 +21,7 @@ Storage, batch first, in blocks whose rows the schema names:
   and the sensor noise;
 * ``counters`` (kernel.COUNTERS, batch), integers: steps taken, the next
   switching instant of w, whether the row steps, its random stream;
-* the leader's exact transitions (batch, 2, 4, 6), and each row's
+* the leader's exact transitions (batch, 2, 4, 5: dynamics.leader_transition_into), and each row's
   disturbance table and switching instants.
 
 Named views (``batch.speed``, ``batch.tau``, ...) read rows of the blocks.
@@ -100,8 +100,8 @@ class PlatoonBatch:
         self.platoon = np.zeros((len(PLATOON_FIELDS), n_platoons))
         self.counters = np.zeros((len(kernel.COUNTERS), n_platoons), dtype=np.int64)
         self.counters[kernel.ACTIVE] = 1
-        self.leader = np.zeros((n_platoons, 2, 4, 6))
-        self.leader[..., :4] = np.eye(4)
+        self.leader = np.zeros((n_platoons, 2, 4, dynamics.STORED_TRANSITION_COLUMNS))
+        self.leader[..., :3] = np.eye(4)[:, 1:]  # the identity (its first column is implied)
         # int16 holds every truck index (n_trucks <= 1000) in a quarter of int64's memory
         self.permutation = np.tile(np.arange(n_trucks, dtype=np.int16), (n_platoons, 1))
         self.has_params = np.zeros(n_platoons, dtype=bool)

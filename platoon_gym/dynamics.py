@@ -130,19 +130,27 @@ def leader_generator(k1, k2, k3, tau, h, alpha):
     return m
 
 
+#: Columns of a stored leader transition (leader_transition_into): phi's but the position's,
+#: then gamma_mu and gamma_ref. The position feeds back into nothing, so phi's first column is
+#: e_0, exactly (tests/test_kernel.py), and holding it cost 1 MB at 16384 platoons.
+STORED_TRANSITION_COLUMNS = 5
+
+
 @jit
 def leader_transition_into(out, k1, k2, k3, tau, h, dt):
-    """out (2, 4, 6): per mode (SATURATED, LINEAR) the rows [phi | gamma_mu | gamma_ref]
-    of x(t + dt) = phi x + gamma_mu mu + gamma_ref V_ref."""
+    """out (2, 4, STORED_TRANSITION_COLUMNS): per mode (SATURATED, LINEAR) the rows
+    [phi_1 phi_2 phi_3 | gamma_mu | gamma_ref] of x(t + dt) = phi x + gamma_mu mu + gamma_ref V_ref,
+    phi's columns but the first (e_0: see STORED_TRANSITION_COLUMNS); :func:`leader_advanced` applies it."""
     for mode in range(2):
         e = expm(leader_generator(k1, k2, k3, tau, h, float(mode)) * dt)
-        out[mode, :, :] = e[:4, :]
+        out[mode, :, :] = e[:4, 1:]
 
 
 @jit
 def leader_transitions(gains, tau, h, dt):
-    """Exact transitions (n, 2, 4, 6) of n leaders with gains (n, 3), tau_1 (n,), h_1 (n,)."""
-    out = np.empty((gains.shape[0], 2, 4, 6))
+    """Stored exact transitions (n, 2, 4, STORED_TRANSITION_COLUMNS) of n leaders with gains (n, 3),
+    tau_1 (n,), h_1 (n,) (see :func:`leader_transition_into`)."""
+    out = np.empty((gains.shape[0], 2, 4, STORED_TRANSITION_COLUMNS))
     for k in range(gains.shape[0]):
         leader_transition_into(out[k], gains[k, 0], gains[k, 1], gains[k, 2], tau[k], h[k], dt)
     return out
@@ -165,6 +173,15 @@ def leader_input(u1, w, u_min, u_max, mode):
 def leader_component(t, k, x0, x1, x2, x3, mu, v_ref):
     """Component k of x(t + dt) for a transition t (4, 6) = [phi | gamma_mu | gamma_ref]."""
     return t[k, 0] * x0 + t[k, 1] * x1 + t[k, 2] * x2 + t[k, 3] * x3 + t[k, 4] * mu + t[k, 5] * v_ref
+
+
+@inline
+def leader_advanced(t, k, x0, x1, x2, x3, mu, v_ref):
+    """:func:`leader_component` of a stored transition t (4, STORED_TRANSITION_COLUMNS): the sum
+    in the same order, phi e_0 = e_0 written in (the same bits, but where every term is zero)."""
+    if k == 0:
+        return x0 + t[0, 0] * x1 + t[0, 1] * x2 + t[0, 2] * x3 + t[0, 3] * mu + t[0, 4] * v_ref
+    return t[k, 0] * x1 + t[k, 1] * x2 + t[k, 2] * x3 + t[k, 3] * mu + t[k, 4] * v_ref
 
 
 # --- matrix exponential ------------------------------------------------------------------------

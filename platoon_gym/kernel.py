@@ -146,10 +146,10 @@ def _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader,
         else:
             transition = leader[b, dynamics.LINEAR if linear else dynamics.SATURATED]
             v_ref = platoon[V_REF, b]
-            s1 = dynamics.leader_component(transition, 0, x0, x1, x2, u1, mu, v_ref)
-            v1 = dynamics.leader_component(transition, 1, x0, x1, x2, u1, mu, v_ref)
-            a1 = dynamics.leader_component(transition, 2, x0, x1, x2, u1, mu, v_ref)
-            c1 = dynamics.leader_component(transition, 3, x0, x1, x2, u1, mu, v_ref)
+            s1 = dynamics.leader_advanced(transition, 0, x0, x1, x2, u1, mu, v_ref)
+            v1 = dynamics.leader_advanced(transition, 1, x0, x1, x2, u1, mu, v_ref)
+            a1 = dynamics.leader_advanced(transition, 2, x0, x1, x2, u1, mu, v_ref)
+            c1 = dynamics.leader_advanced(transition, 3, x0, x1, x2, u1, mu, v_ref)
         while switch_times[b, nxt] <= end + eps:  # instants inside or on the boundary are behind us now
             nxt += 1
         counters[SWITCH_NEXT, b] = nxt
@@ -205,11 +205,12 @@ def _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_st
         for j in range(n):
             _add_own_terms(sums, 0, 0, state, memory, b, controlled[b, j], dt)
         reward = 0.0
+        w = b if weights.shape[0] > 1 else 0  # (one row: every platoon's)
         for k in range(N_FOLLOWER_TERMS):  # means over the controlled followers
             scores[k, b] = sums[k, 0, 0] / n
-            reward += weights[b, k] * scores[k, b]
+            reward += weights[w, k] * scores[k, b]
         scores[N_FOLLOWER_TERMS, b] = collision
-        scores[N_TERMS, b] = reward + weights[b, N_FOLLOWER_TERMS] * collision
+        scores[N_TERMS, b] = reward + weights[w, N_FOLLOWER_TERMS] * collision
         if write_agent_terms:  # each follower's own, unaveraged terms
             for i in range(1, state.shape[2]):
                 agent_terms[:, b, i - 1] = 0.0

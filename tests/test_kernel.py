@@ -131,8 +131,20 @@ def test_batched_leader_transitions_are_the_exponentials():
     got = dynamics.leader_transitions(gains, tau, h, 0.1)
     for i in range(9):
         for mode in (0, 1):
-            want = scipy.linalg.expm(dynamics.leader_generator(*gains[i], tau[i], h[i], float(mode)) * 0.1)[:4]
+            want = scipy.linalg.expm(dynamics.leader_generator(*gains[i], tau[i], h[i], float(mode)) * 0.1)[:4, 1:]
             np.testing.assert_allclose(got[i, mode], want, rtol=0, atol=1e-13 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.1, 0.5, 2.0])
+def test_the_leader_transition_moves_the_position_by_itself_exactly(dt):
+    """What lets the batch leave out phi's first column (dynamics.STORED_TRANSITION_COLUMNS): the
+    position feeds back into nothing, and the compiled exponential keeps that exactly."""
+    rng = np.random.default_rng(2)
+    for tau, h in zip(rng.uniform(0.05, 5, 200), rng.uniform(0.1, 3, 200)):
+        gains = leader_gains_from_poles(tau, h)
+        for mode in (0.0, 1.0):
+            column = dynamics.expm(dynamics.leader_generator(*gains, tau, h, mode) * dt)[:4, 0]
+            assert column.tolist() == [1.0, 0.0, 0.0, 0.0]
 
 
 def test_discrete_truck_matrices_are_the_exponential():

@@ -104,6 +104,8 @@ def test_heterogeneous_per_env_parameters_equal_single_envs(control):
     ours = PlatoonVectorEnv(len(PER_ENV), per_env_kwargs=PER_ENV, **common)
     ref = SyncVectorEnv([functools.partial(PlatoonEnv, **{**common, **kw}) for kw in PER_ENV])
     compare(ours, ref, steps=70, seed=5, scale=0.5)
+    assert ours.task.weights.shape == (len(PER_ENV), len(REWARD_TERMS))  # one row has its own
+    assert PlatoonVectorEnv(3, **common).task.weights.shape == (1, len(REWARD_TERMS))  # held once
     with pytest.raises(ValueError, match="n_trucks"):
         PlatoonVectorEnv(2, per_env_kwargs=[{}, {"n_trucks": 5}])
 
