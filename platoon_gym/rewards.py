@@ -80,14 +80,16 @@ def drive_energy_kj(speed, acceleration, gap_ahead, gap_behind, dt):
     drag = _reduction(_C_AHEAD, gap_ahead) * _reduction(_C_BEHIND, gap_behind)
     sign = 1.0 if speed > 0.0 else (-1.0 if speed < 0.0 else 0.0)
     power = (_MASS * acceleration + sign * (_ROLLING + _AIR * drag * speed * speed)) * speed
-    return max(power, 0.0) * dt / 1000.0
+    return max(power, 0.0) * (dt / 1000.0)  # (one division per step, not per truck: see add_follower_terms)
 
 
 @inline
 def add_follower_terms(out, k, j, spacing_error, relative_speed, u_applied, acceleration_change, speed, acceleration,
                        gap_ahead, gap_behind, dt):  # fmt: skip
     """out[:, k, j] += the unweighted per-follower terms of :data:`FOLLOWER_TERMS`, in that order."""
-    jerk = acceleration_change / dt
+    # times 1 / dt, which the compiler computes once per step (a division per truck takes the
+    # processor as long as a dozen other operations: four of them made the terms a third of the step)
+    jerk = acceleration_change * (1.0 / dt)
     out[0, k, j] -= spacing_error * spacing_error
     out[1, k, j] -= relative_speed * relative_speed
     out[2, k, j] -= u_applied * u_applied
