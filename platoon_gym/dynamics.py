@@ -117,17 +117,24 @@ def spacing_error_of(gap, v, r, h):
 def leader_generator(k1, k2, k3, tau, h, alpha):
     """6x6 generator of the leader augmented with its held inputs (mu, V_ref):
     the first four rows of expm(generator * dt) are the exact transition."""
-    m = np.zeros((6, 6))
-    m[0, 1] = 1.0
-    m[1, 2] = 1.0
-    m[2, 2] = -1.0 / tau
-    m[2, 3] = alpha / tau  # u_1 drives the driveline unless saturated
-    m[2, 4] = 1.0 / tau  # mu
-    m[3, 1] = k1 / h
-    m[3, 2] = k2 / h
-    m[3, 3] = (k3 - 1.0) / h
-    m[3, 5] = -k1 / h  # the controller regulates V_1 - V_ref
+    m = np.empty((6, 6))
+    _leader_generator_into(m, k1, k2, k3, tau, h, alpha, 1.0)
     return m
+
+
+@inline
+def _leader_generator_into(m, k1, k2, k3, tau, h, alpha, t):
+    """m <- :func:`leader_generator` times t, each entry as ``leader_generator(...) * t`` makes it."""
+    m[:, :] = 0.0
+    m[0, 1] = 1.0 * t
+    m[1, 2] = 1.0 * t
+    m[2, 2] = (-1.0 / tau) * t
+    m[2, 3] = (alpha / tau) * t  # u_1 drives the driveline unless saturated
+    m[2, 4] = (1.0 / tau) * t  # mu
+    m[3, 1] = (k1 / h) * t
+    m[3, 2] = (k2 / h) * t
+    m[3, 3] = ((k3 - 1.0) / h) * t
+    m[3, 5] = (-k1 / h) * t  # the controller regulates V_1 - V_ref
 
 
 #: Columns of a stored leader transition (leader_transition_into): phi's but the position's,
@@ -141,8 +148,13 @@ def leader_transition_into(out, k1, k2, k3, tau, h, dt):
     """out (2, 4, STORED_TRANSITION_COLUMNS): per mode (SATURATED, LINEAR) the rows
     [phi_1 phi_2 phi_3 | gamma_mu | gamma_ref] of x(t + dt) = phi x + gamma_mu mu + gamma_ref V_ref,
     phi's columns but the first (e_0: see STORED_TRANSITION_COLUMNS); :func:`leader_advanced` applies it."""
+    # one buffer for the generator and the exponential's work (allocations, ten of them per
+    # leader, took half the time of the two exponentials: a reset makes a new leader per row)
+    work = np.empty((_EXPM_BUFFERS + 1, 6, 6))
+    generator = work[_EXPM_BUFFERS]
     for mode in range(2):
-        e = expm(leader_generator(k1, k2, k3, tau, h, float(mode)) * dt)
+        _leader_generator_into(generator, k1, k2, k3, tau, h, float(mode), dt)
+        e = _expm_into(generator, 6, work)
         out[mode, :, :] = e[:4, 1:]
 
 
@@ -244,16 +256,23 @@ def _solve_into(a, x, n):
                     x[r, j] -= f * x[c, j]
 
 
+#: The (n, n) work buffers of :func:`_expm_into`.
+_EXPM_BUFFERS = 8
+
+
 @jit
 def expm(a):
     """exp(a) of a small square matrix (see the comment above)."""
-    if a.shape[0] == 6:  # the leader's generator: its size known to the compiler, whose loops then unroll
-        return _expm_of_size(a, 6)  # (0.73 against 1.1 us, the same bits)
-    return _expm_of_size(a, a.shape[0])
+    n = a.shape[0]
+    work = np.empty((_EXPM_BUFFERS, n, n))
+    if n == 6:  # the leader's generator: its size known to the compiler, whose loops then unroll
+        return _expm_into(a, 6, work).copy()  # (0.73 against 1.1 us, the same bits)
+    return _expm_into(a, n, work).copy()
 
 
 @inline
-def _expm_of_size(a, n):
+def _expm_into(a, n, work):
+    """exp(a) of an n x n matrix, computed in work (_EXPM_BUFFERS, n, n): returns a view of it."""
     norm = 0.0
     for j in range(n):
         column = 0.0
@@ -268,8 +287,8 @@ def _expm_of_size(a, n):
         squarings = int(np.ceil(np.log2(norm / _THETA[4])))
     scale = 2.0**-squarings
     b = _PADE[degree]
-    work = np.empty((6, n, n))  # the scaled a, its even powers a^2 .. a^8, a product
-    x, p2, p4, p6, p8, product = work[0], work[1], work[2], work[3], work[4], work[5]
+    # the scaled a, its even powers a^2 .. a^8, a product, and two sums
+    x, p2, p4, p6, p8, product, odd, even = work[0], work[1], work[2], work[3], work[4], work[5], work[6], work[7]
     for i in range(n):
         for j in range(n):
             x[i, j] = a[i, j] * scale
@@ -280,8 +299,8 @@ def _expm_of_size(a, n):
         _matmul_into(p4, p2, p6, n)
     if degree == 3:
         _matmul_into(p6, p2, p8, n)
-    odd = np.zeros((n, n))  # sum of b_{2k+1} a^{2k}, then a times it
-    even = np.zeros((n, n))  # sum of b_{2k} a^{2k}
+    odd[:, :] = 0.0  # sum of b_{2k+1} a^{2k}, then a times it
+    even[:, :] = 0.0  # sum of b_{2k} a^{2k}
     for i in range(n):
         odd[i, i] = b[1]
         even[i, i] = b[0]
