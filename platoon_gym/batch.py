@@ -96,7 +96,16 @@ class PlatoonBatch:
         self.link_parameters = link_parameters
         # what the reset compares against, writable (numba compiles read-only arguments anew)
         self._link_argument = np.zeros((0, n_trucks)) if link_parameters is None else link_parameters.copy()
-        self.trucks = np.ones((truck_parameter_rows(link_parameters is None), *shape))
+        n_state, n_parameters = len(STATE_FIELD_NAMES), truck_parameter_rows(link_parameters is None)
+        self._joint = None
+        if n_platoons == 1:
+            # the single env copies its state and parameters into each step's info: in one block,
+            # with a row of zeros after them (ideal links' message ages), they are one copy, not three
+            self._joint = np.zeros((n_state + n_parameters + 1, *shape))
+            self.state = self._joint[:n_state]
+            self._joint[n_state: n_state + n_parameters] = 1.0
+        self.trucks = (np.ones((n_parameters, *shape)) if self._joint is None
+                       else self._joint[n_state: n_state + n_parameters])  # fmt: skip
         self.platoon = np.zeros((len(PLATOON_FIELDS), n_platoons))
         self.counters = np.zeros((len(kernel.COUNTERS), n_platoons), dtype=np.int64)
         self.counters[kernel.ACTIVE] = 1
@@ -143,6 +152,15 @@ class PlatoonBatch:
                 setattr(self, block, self._pool.copy(getattr(self, block)))
             self.layout_version += 1
         return getattr(self, block)
+
+    def joint_rows(self) -> np.ndarray | None:
+        """A batch of one platoon: its state rows, parameter rows and a row of zeros, (fields,
+        trucks), one view, while the state and parameter blocks are the ones made with it (a
+        published block is replaced, and a copy of the batch holds separate arrays); else None."""
+        joint = self._joint
+        if joint is None or self.state.base is not joint or self.trucks.base is not joint:
+            return None
+        return joint[:, 0]
 
     @property
     def step_count(self) -> np.ndarray:

@@ -210,15 +210,21 @@ class PlatoonTask(TaskResets):
             # views of the blocks the single env reads every step (they are replaced only
             # where published, or reset while published): making them took 1 us of its step
             views = self._row_views = (row, b.state, b.trucks, b.state[:, row], b.trucks[:, row], self.flags[:, row],
-                                       self.scores[:, row])  # fmt: skip
+                                       self.scores[:, row], b.joint_rows())  # fmt: skip
         flags, scores = views[5].tolist(), views[6].tolist()
-        trucks = views[4].copy()
-        if b.link_parameters is not None:
-            trucks = self._with_link_parameters(trucks)
+        if views[7] is not None:  # one copy of the state, parameter and zero rows (see PlatoonBatch.joint_rows)
+            joint = views[7].copy()
+            links = (self._ideal_truck_row[0].copy(), joint[-1]) if self._ideal_links else self._links(row)
+            state = trucks = iter(joint)  # _assemble takes the state rows, then the parameters' from it
+        else:
+            state, trucks = views[3].copy(), views[4].copy()
+            if b.link_parameters is not None:
+                trucks = self._with_link_parameters(trucks)
+            links = self._links(row)
         # (.item: Python numbers without numpy scalars in between)
-        info = self._assemble(b.counters.item(kernel.STEP_COUNT, row) * b.dt, views[3].copy(), trucks,
+        info = self._assemble(b.counters.item(kernel.STEP_COUNT, row) * b.dt, state, trucks,
                               b.platoon.item(kernel.DISTURBANCE, row), flags, scores,
-                              self.controlled.item(row, 0) + 1 if self._ego else None, self._links(row))  # fmt: skip
+                              self.controlled.item(row, 0) + 1 if self._ego else None, links)  # fmt: skip
         return scores[-1], flags[kernel.TERMINATED], flags[kernel.TRUNCATED], info
 
     def _with_link_parameters(self, trucks: np.ndarray, publish: bool = False) -> Sequence[np.ndarray]:
@@ -257,7 +263,8 @@ class PlatoonTask(TaskResets):
         return self._published_links
 
     def _assemble(self, time, state, trucks, disturbance, flags, scores, ego, links) -> dict[str, Any]:
-        """The info dict: the one place that names its keys (one platoon or a batch of them)."""
+        """The info dict: the one place that names its keys (one platoon or a batch of them).
+        ``state`` and ``trucks`` yield their rows in order (they may be one iterator over both)."""
         info: dict[str, Any] = {"time": time}  # [s]
         info.update(zip(STATE_FIELD_NAMES, state))  # per truck, see schema.STATE_FIELDS
         info["disturbance"] = disturbance  # [m/s^2] w over the last step
