@@ -283,13 +283,12 @@ _observe_followers = inline(_observe_followers)  # noqa: F821
 
 @inline
 def observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, previous_obs, follower_obs,
-            write_follower_obs, dt, first):  # fmt: skip
+            write_follower_obs, dt, first, noise):  # fmt: skip
     """Messages, sensor readings and observation of each row in ``rows`` (``first``: just reset).
     A frozen row (counters[ACTIVE] 0) sees what it saw at its last step: its row of
-    ``previous_obs``, and its ``follower_obs`` as they are."""
+    ``previous_obs``, and its ``follower_obs`` as they are. ``noise`` (scratch_shapes): this
+    instant's sensor errors of one row at a time, drawn by comm.relays and read right after."""
     streams = counters[STREAM]  # a view, made once: views made per row (this and controlled[b]) cost 7 % of the step
-    # this instant's sensor errors of one row at a time, drawn by comm.relays and read right after
-    noise = np.zeros((len(comm.NOISE_STD), state.shape[2]))
     for b in rows:
         if not (first or counters[ACTIVE, b]):
             obs[b] = previous_obs[b]
@@ -309,15 +308,15 @@ def observe(rows, state, memory, messages, trucks, platoon, counters, controlled
 
 def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, previous_obs, use_base, memory,
            messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights,
-           n_steps, scores, flags, agent_terms, follower_obs, scalars):  # fmt: skip
+           n_steps, scores, flags, agent_terms, follower_obs, scalars, scratch):  # fmt: skip
     """Every phase of the step for the rows lo..hi, which stay in cache meanwhile. The
     baseline followers of ego mode (``use_base``) read ``follower_obs``; ``agent_terms``
     is written where it holds every row, (N_TERMS, batch, trucks - 1). ``scalars`` is
     (dt, mode, bound) as one argument: CPython passes a call of more than 30 arguments
-    as *args, which numba cannot inline."""
+    as *args, which numba cannot inline; ``scratch`` is (sums, commands, noise) of
+    :func:`scratch_shapes` (commands: the followers', which the physics reads)."""
     dt, mode, bound = scalars
-    sums = np.zeros((N_FOLLOWER_TERMS, 1, 1))
-    commands = np.zeros((hi - lo, state.shape[2] - 1))  # the followers' commands, read by the physics
+    sums, commands, noise = scratch
     write_agent_terms = agent_terms.shape[0] == N_TERMS and agent_terms.shape[1] == state.shape[1]
     _commands(lo, hi, actions, controlled, base_actions, use_base, trucks, commands, counters)
     _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader, w_table, w_count, switch_times,
@@ -325,7 +324,7 @@ def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, previo
     _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_steps, dt, bound, scores, flags,
              agent_terms, write_agent_terms, sums)  # fmt: skip
     observe(range(lo, hi), state, memory, messages, trucks, platoon, counters, controlled, obs, previous_obs,
-            follower_obs, use_base, dt, False)  # fmt: skip
+            follower_obs, use_base, dt, False, noise)  # fmt: skip
 
 
 # One chunk's code, compiled twice: inlined into the one-thread step (a compiled call with
@@ -356,13 +355,14 @@ def step(actions, base_actions, previous, state, in_place, obs, previous_obs, us
     if not _finite(actions):
         return False
     (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps,
-     scores, flags, agent_terms, follower_obs) = block_table.unpack(block_addresses, block_shapes)  # fmt: skip
+     scores, flags, agent_terms, follower_obs, sums, commands, noise) = block_table.unpack(block_addresses,
+                                                                                         block_shapes)  # fmt: skip
     n_rows = state.shape[1]
     for lo in range(0, n_rows, CHUNK):
         _chunk_inlined(lo, min(lo + CHUNK, n_rows), actions, base_actions, previous, state, in_place, obs,
                        previous_obs, use_base, memory, messages, trucks, platoon, counters, leader, w_table, w_count,
                        switch_times, controlled, weights, n_steps, scores, flags, agent_terms, follower_obs,
-                       (dt, mode, bound))  # fmt: skip
+                       (dt, mode, bound), (sums, commands, noise))  # fmt: skip
     return True
 
 
@@ -374,15 +374,23 @@ def step_parallel(actions, base_actions, previous, state, in_place, obs, previou
     if not _finite(actions):
         return False
     (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps,
-     scores, flags, agent_terms, follower_obs) = block_table.unpack(block_addresses, block_shapes)  # fmt: skip
+     scores, flags, agent_terms, follower_obs, sums, commands, noise) = block_table.unpack(block_addresses,
+                                                                                         block_shapes)  # fmt: skip
     n_rows = state.shape[1]
     for chunk in prange((n_rows + CHUNK - 1) // CHUNK):
+        # each chunk's own scratch, shaped as the table's (which one thread uses)
+        scratch = (np.empty_like(sums), np.empty_like(commands), np.empty_like(noise))
         _chunk_called(chunk * CHUNK, min(chunk * CHUNK + CHUNK, n_rows), actions, base_actions, previous, state,
                       in_place, obs, previous_obs, use_base, memory, messages, trucks, platoon, counters,
-                      leader,
-                      w_table, w_count, switch_times, controlled, weights, n_steps, scores, flags,
-                      agent_terms, follower_obs, (dt, mode, bound))  # fmt: skip
+                      leader, w_table, w_count, switch_times, controlled, weights, n_steps, scores, flags,
+                      agent_terms, follower_obs, (dt, mode, bound), scratch)  # fmt: skip
     return True
+
+
+def scratch_shapes(n_trucks: int) -> tuple[tuple[int, ...], ...]:
+    """Shapes of the step's scratch arrays (block_table.BLOCKS' last three): one row's reward
+    sums, a chunk's follower commands, one row's sensor errors."""
+    return (N_FOLLOWER_TERMS, 1, 1), (CHUNK, n_trucks - 1), (len(comm.NOISE_STD), n_trucks)
 
 
 #: Rows from which :func:`step_parallel` is faster than :func:`step` (threads cost ~20 us to start).

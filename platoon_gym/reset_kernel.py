@@ -121,7 +121,7 @@ def first_observation(rows, state, memory, messages, trucks, platoon, counters, 
             scores[f, b] = 0.0
     # (first: every row relays and observes anew, none copies a previous observation)
     observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, obs, follower_obs,
-            write_follower_obs, dt, True)  # fmt: skip
+            write_follower_obs, dt, True, np.empty((len(comm.NOISE_STD), state.shape[2])))  # fmt: skip
 
 
 #: reset_rows' ``ego``: every follower is controlled, or the ego is drawn

@@ -103,6 +103,7 @@ class PlatoonTask(TaskResets):
         self.flags = np.zeros((len(kernel.FLAGS), n_platoons), dtype=bool)
         self.agent_terms = np.zeros((len(REWARD_TERMS), n_platoons, m - 1) if agent_rewards else (1, 1, 1))
         self._no_base = np.zeros((1, 1))
+        self._scratch = tuple(np.zeros(shape) for shape in kernel.scratch_shapes(m))
         self._warned_leader_zero = False
         self._scenario_cache: dict[tuple, Any] = {}  # a choice's cache key -> Disturbance
         self._single_config = row_configs is None or all(c is config for c in configs)
@@ -153,7 +154,7 @@ class PlatoonTask(TaskResets):
         if self._arguments[0] != b.layout_version:
             blocks = (b.memory, b.messages, b.trucks, b.platoon, b.counters, b.leader, b.w_table, b.w_count,
                       b.switch_times, self.controlled, self.weights, self.n_steps, self.scores, self.flags,
-                      self.agent_terms, self.follower_obs)  # fmt: skip
+                      self.agent_terms, self.follower_obs, *self._scratch)  # fmt: skip
             self._arguments = (b.layout_version, (self.follower_policy is not None, *block_table(blocks), b.dt, b.mode,
                                                   LEADER_DIVERGENCE_BOUND), blocks)  # fmt: skip
         return self._arguments
