@@ -82,7 +82,6 @@ class PlatoonBatch:
         self.n_platoons, self.n_trucks, self.dt = n_platoons, n_trucks, float(dt)
         self.leader_saturation = leader_saturation
         self.mode = dynamics.LEADER_SATURATION_CODES[leader_saturation]
-        self.state = np.zeros((len(STATE_FIELD_NAMES), *shape))
         self.memory = np.zeros((memory_rows(links), *shape))
         self.messages = np.zeros((int(message_depth) if links else 0, len(SENT), *shape))
         if link_parameters is not None:
@@ -97,15 +96,15 @@ class PlatoonBatch:
         # what the reset compares against, writable (numba compiles read-only arguments anew)
         self._link_argument = np.zeros((0, n_trucks)) if link_parameters is None else link_parameters.copy()
         n_state, n_parameters = len(STATE_FIELD_NAMES), truck_parameter_rows(link_parameters is None)
-        self._joint = None
         if n_platoons == 1:
             # the single env copies its state and parameters into each step's info: in one block,
             # with a row of zeros after them (ideal links' message ages), they are one copy, not three
             self._joint = np.zeros((n_state + n_parameters + 1, *shape))
-            self.state = self._joint[:n_state]
-            self._joint[n_state: n_state + n_parameters] = 1.0
-        self.trucks = (np.ones((n_parameters, *shape)) if self._joint is None
-                       else self._joint[n_state: n_state + n_parameters])  # fmt: skip
+            self.state, self.trucks = self._joint[:n_state], self._joint[n_state:-1]
+            self.trucks[...] = 1.0
+        else:
+            self._joint = None
+            self.state, self.trucks = np.zeros((n_state, *shape)), np.ones((n_parameters, *shape))
         self.platoon = np.zeros((len(PLATOON_FIELDS), n_platoons))
         self.counters = np.zeros((len(kernel.COUNTERS), n_platoons), dtype=np.int64)
         self.counters[kernel.ACTIVE] = 1

@@ -94,10 +94,10 @@ class PlatoonTask(TaskResets):
             # each baseline follower runs on its own, from its own observation row
             self.follower_policy = make_baseline(config.follower_baseline, dt=config.dt, layout="local")
         self.n_steps = np.array([c.n_steps for c in configs], dtype=np.int64)
-        weights = np.array([[c.reward_weights[k] for k in REWARD_TERMS] for c in distinct])
+        weights = {id(c): [c.reward_weights[k] for k in REWARD_TERMS] for c in distinct}
+        shared = len({tuple(w) for w in weights.values()}) == 1
         #: (batch, terms), or (1, terms) where every row has the same (0.8 MB at 16384 platoons)
-        self.weights = (weights[:1] if (weights == weights[0]).all()
-                        else np.array([[c.reward_weights[k] for k in REWARD_TERMS] for c in configs]))  # fmt: skip
+        self.weights = np.array([weights[id(c)] for c in (configs[:1] if shared else configs)])
         self.agent_rewards = bool(agent_rewards)
         self.scores = np.zeros((len(REWARD_TERMS) + 1, n_platoons))  # terms, then the reward
         self.flags = np.zeros((len(kernel.FLAGS), n_platoons), dtype=bool)
