@@ -10,21 +10,24 @@ the arrays from them (``numba.carray``), which costs nothing at run time.
 
 What the table skips is numba's check of each array's type, so
 :func:`block_table` makes it: every block must be a writable, C-contiguous
-ndarray of the dtype and dimension :data:`BLOCKS` declares, or it raises. The
-table holds no reference: its caller keeps the arrays alive for as long as it
-uses the table (platoon_gym.task keeps both in one tuple), as draws.py's
-generator handles are kept with their generators.
+ndarray of the dtype and dimension :data:`BLOCKS` declares, or it raises,
+naming the block. The check and the reading of the addresses are one compiled
+call (``_fill_table``, compiled for the declared types only). The table holds no
+reference: its caller keeps the arrays alive for as long as it uses the table
+(platoon_gym.task keeps both in one tuple), as draws.py's generator handles are
+kept with their generators.
 """
 
 from __future__ import annotations
 
 from typing import Sequence
 
+import numba
 import numpy as np
 from numba import carray, types  # noqa: F401 (carray: the generated unpack calls it)
 from numba.extending import intrinsic
 
-from platoon_gym._jit import inline
+from platoon_gym._jit import CACHE, inline
 
 #: (name, dtype, ndim) of each block, in the order of the step's arguments (platoon_gym.kernel.step).
 BLOCKS: tuple[tuple[str, str, int], ...] = (
@@ -47,15 +50,32 @@ def block_table(arrays: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         raise TypeError(f"block_table needs the {len(BLOCKS)} blocks {BLOCK_NAMES}, got {len(arrays)} arrays")
     addresses = np.empty(len(BLOCKS), dtype=np.int64)
     shapes = np.zeros((len(BLOCKS), _MAX_NDIM), dtype=np.int64)
-    for k, ((name, dtype, ndim), array) in enumerate(zip(BLOCKS, arrays)):
-        if not (type(array) is np.ndarray and array.dtype == np.dtype(dtype) and array.ndim == ndim
+    try:  # numba's dispatcher checks each block against its declared type (see _fill_table)
+        _fill_table(addresses, shapes, *arrays)
+    except TypeError:
+        _refuse_the_first_undeclared(arrays)
+        raise
+    return addresses, shapes
+
+
+def _refuse_the_first_undeclared(arrays: Sequence[np.ndarray]) -> None:
+    """Raise TypeError naming the first of ``arrays`` that is not what BLOCKS declares."""
+    for (name, dtype, ndim), array in zip(BLOCKS, arrays):
+        if not (isinstance(array, np.ndarray) and array.dtype == np.dtype(dtype) and array.ndim == ndim
                 and array.flags.c_contiguous and array.flags.writeable):  # fmt: skip
             got = (f"{array.dtype} {array.shape}, C-contiguous {array.flags.c_contiguous}, writable "
                    f"{array.flags.writeable}" if isinstance(array, np.ndarray) else type(array).__name__)  # fmt: skip
             raise TypeError(f"block {name!r} must be a writable C-contiguous {ndim}-D {dtype} ndarray, got {got}")
-        addresses[k] = array.ctypes.data
-        shapes[k, :ndim] = array.shape
-    return addresses, shapes
+
+
+def _fill_table_source() -> str:
+    """``_fill_table``: each block's address and shape into the table, one line each."""
+    blocks = ", ".join(f"b{k}" for k in range(len(BLOCKS)))
+    lines = [f"def _fill_table(addresses, shapes, {blocks}):"]
+    for k, (_, _, ndim) in enumerate(BLOCKS):
+        lines.append(f"    addresses[{k}] = b{k}.ctypes.data")
+        lines += [f"    shapes[{k}, {d}] = b{k}.shape[{d}]" for d in range(ndim)]
+    return "\n".join(lines) + "\n"
 
 
 @intrinsic
@@ -83,3 +103,10 @@ def _unpack_source() -> str:
 # compiled under this file's name, so that numba caches it (and platoon_gym._jit stamps it) with the rest
 exec(compile(_unpack_source(), __file__, "exec"))
 unpack = inline(unpack)  # noqa: F821
+exec(compile(_fill_table_source(), __file__, "exec"))
+# compiled for the declared types only: the dispatcher then refuses any other block with a TypeError
+# (read-only, not C-contiguous, another dtype or dimension), at 90 ns a block, where reading
+# ``ndarray.ctypes.data`` and the flags in Python took 3 us a block, 60 us a table
+_fill_table = numba.njit([(types.int64[::1], types.int64[:, ::1],
+                           *(types.Array(getattr(types, dtype), ndim, "C") for _, dtype, ndim in BLOCKS))],
+                         cache=CACHE)(_fill_table)  # noqa: F821
