@@ -178,18 +178,22 @@ def _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader,
 
 
 @inline
-def _add_own_terms(out, k, j, state, memory, b, i, dt):
-    """out[:, k, j] += follower i's unweighted terms (rewards.FOLLOWER_TERMS)."""
+def _own_costs(state, memory, b, i, dt):
+    """Follower i's unweighted costs (rewards.follower_costs)."""
     behind = state[GAP, b, i + 1] if i + 1 < state.shape[2] else math.inf
-    rewards.add_follower_terms(out, k, j, state[ERROR, b, i], state[SPEED, b, i - 1] - state[SPEED, b, i],
-                               state[APPLIED, b, i], state[ACCELERATION, b, i] - memory[ACC_BEFORE, b, i],
-                               state[SPEED, b, i], state[ACCELERATION, b, i], state[GAP, b, i], behind, dt)
+    return rewards.follower_costs(state[ERROR, b, i], state[SPEED, b, i - 1] - state[SPEED, b, i],
+                                  state[APPLIED, b, i], state[ACCELERATION, b, i] - memory[ACC_BEFORE, b, i],
+                                  state[SPEED, b, i], state[ACCELERATION, b, i], state[GAP, b, i], behind, dt)
 
 
 @inline
 def _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_steps, dt, bound, scores, flags,
-             agent_terms, write_agent_terms, sums):  # fmt: skip
+             agent_terms, write_agent_terms):  # fmt: skip
     n = controlled.shape[1]
+    # every follower is controlled (control "all", or ego mode's one follower): controlled[b, j]
+    # is j + 1, and a loop over range(1, trucks) lets the compiler drop the checks an index read
+    # from memory needs (negative indices wrap around)
+    every_follower = n == state.shape[2] - 1
     for b in range(lo, hi):
         if not counters[ACTIVE, b]:
             continue
@@ -201,20 +205,25 @@ def _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_st
         flags[COLLIDED, b], flags[DIVERGED, b] = collided, diverged
         flags[TERMINATED, b], flags[TRUNCATED, b] = collided or diverged, counters[STEP_COUNT, b] >= n_steps[b]
         collision = -1.0 if collided else 0.0
-        sums[:] = 0.0
-        for j in range(n):
-            _add_own_terms(sums, 0, 0, state, memory, b, controlled[b, j], dt)
+        sums = rewards.NO_TERMS
+        if every_follower:
+            for i in range(1, state.shape[2]):
+                sums = rewards.less(sums, _own_costs(state, memory, b, i, dt))
+        else:
+            for j in range(n):
+                sums = rewards.less(sums, _own_costs(state, memory, b, controlled[b, j], dt))
         reward = 0.0
         w = b if weights.shape[0] > 1 else 0  # (one row: every platoon's)
         for k in range(N_FOLLOWER_TERMS):  # means over the controlled followers
-            scores[k, b] = sums[k, 0, 0] / n
+            scores[k, b] = sums[k] / n
             reward += weights[w, k] * scores[k, b]
         scores[N_FOLLOWER_TERMS, b] = collision
         scores[N_TERMS, b] = reward + weights[w, N_FOLLOWER_TERMS] * collision
         if write_agent_terms:  # each follower's own, unaveraged terms
             for i in range(1, state.shape[2]):
-                agent_terms[:, b, i - 1] = 0.0
-                _add_own_terms(agent_terms, b, i - 1, state, memory, b, i, dt)
+                own = rewards.less(rewards.NO_TERMS, _own_costs(state, memory, b, i, dt))
+                for k in range(N_FOLLOWER_TERMS):
+                    agent_terms[k, b, i - 1] = own[k]
                 agent_terms[N_FOLLOWER_TERMS, b, i - 1] = collision
 
 
@@ -313,16 +322,16 @@ def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, previo
     baseline followers of ego mode (``use_base``) read ``follower_obs``; ``agent_terms``
     is written where it holds every row, (N_TERMS, batch, trucks - 1). ``scalars`` is
     (dt, mode, bound) as one argument: CPython passes a call of more than 30 arguments
-    as *args, which numba cannot inline; ``scratch`` is (sums, commands, noise) of
+    as *args, which numba cannot inline; ``scratch`` is (commands, noise) of
     :func:`scratch_shapes` (commands: the followers', which the physics reads)."""
     dt, mode, bound = scalars
-    sums, commands, noise = scratch
+    commands, noise = scratch
     write_agent_terms = agent_terms.shape[0] == N_TERMS and agent_terms.shape[1] == state.shape[1]
     _commands(lo, hi, actions, controlled, base_actions, use_base, trucks, commands, counters)
     _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader, w_table, w_count, switch_times,
              commands, dt, mode, in_place)  # fmt: skip
     _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_steps, dt, bound, scores, flags,
-             agent_terms, write_agent_terms, sums)  # fmt: skip
+             agent_terms, write_agent_terms)  # fmt: skip
     observe(range(lo, hi), state, memory, messages, trucks, platoon, counters, controlled, obs, previous_obs,
             follower_obs, use_base, dt, False, noise)  # fmt: skip
 
@@ -355,14 +364,14 @@ def step(actions, base_actions, previous, state, in_place, obs, previous_obs, us
     if not _finite(actions):
         return False
     (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps,
-     scores, flags, agent_terms, follower_obs, sums, commands, noise) = block_table.unpack(block_addresses,
-                                                                                         block_shapes)  # fmt: skip
+     scores, flags, agent_terms, follower_obs, commands, noise) = block_table.unpack(block_addresses,
+                                                                                   block_shapes)  # fmt: skip
     n_rows = state.shape[1]
     for lo in range(0, n_rows, CHUNK):
         _chunk_inlined(lo, min(lo + CHUNK, n_rows), actions, base_actions, previous, state, in_place, obs,
                        previous_obs, use_base, memory, messages, trucks, platoon, counters, leader, w_table, w_count,
                        switch_times, controlled, weights, n_steps, scores, flags, agent_terms, follower_obs,
-                       (dt, mode, bound), (sums, commands, noise))  # fmt: skip
+                       (dt, mode, bound), (commands, noise))  # fmt: skip
     return True
 
 
@@ -374,12 +383,12 @@ def step_parallel(actions, base_actions, previous, state, in_place, obs, previou
     if not _finite(actions):
         return False
     (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps,
-     scores, flags, agent_terms, follower_obs, sums, commands, noise) = block_table.unpack(block_addresses,
-                                                                                         block_shapes)  # fmt: skip
+     scores, flags, agent_terms, follower_obs, commands, noise) = block_table.unpack(block_addresses,
+                                                                                   block_shapes)  # fmt: skip
     n_rows = state.shape[1]
     for chunk in prange((n_rows + CHUNK - 1) // CHUNK):
         # each chunk's own scratch, shaped as the table's (which one thread uses)
-        scratch = (np.empty_like(sums), np.empty_like(commands), np.empty_like(noise))
+        scratch = (np.empty_like(commands), np.empty_like(noise))
         _chunk_called(chunk * CHUNK, min(chunk * CHUNK + CHUNK, n_rows), actions, base_actions, previous, state,
                       in_place, obs, previous_obs, use_base, memory, messages, trucks, platoon, counters,
                       leader, w_table, w_count, switch_times, controlled, weights, n_steps, scores, flags,
@@ -388,9 +397,9 @@ def step_parallel(actions, base_actions, previous, state, in_place, obs, previou
 
 
 def scratch_shapes(n_trucks: int) -> tuple[tuple[int, ...], ...]:
-    """Shapes of the step's scratch arrays (block_table.BLOCKS' last three): one row's reward
-    sums, a chunk's follower commands, one row's sensor errors."""
-    return (N_FOLLOWER_TERMS, 1, 1), (CHUNK, n_trucks - 1), (len(comm.NOISE_STD), n_trucks)
+    """Shapes of the step's scratch arrays (block_table.BLOCKS' last two): a chunk's follower
+    commands, one row's sensor errors."""
+    return (CHUNK, n_trucks - 1), (len(comm.NOISE_STD), n_trucks)
 
 
 #: Rows from which :func:`step_parallel` is faster than :func:`step` (threads cost ~20 us to start).

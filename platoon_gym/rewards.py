@@ -39,7 +39,7 @@ DEFAULT_REWARD_WEIGHTS: dict[str, float] = {
     "collision": 2000.0,  # once, when a gap closes
 }
 REWARD_TERMS: tuple[str, ...] = tuple(DEFAULT_REWARD_WEIGHTS)
-#: The terms :func:`add_follower_terms` adds, in this order (the rest of REWARD_TERMS: collision).
+#: The terms each follower adds (:func:`follower_costs`), in this order (the rest of REWARD_TERMS: collision).
 FOLLOWER_TERMS: tuple[str, ...] = REWARD_TERMS[:5]
 #: The follower terms that are quadratic in the states and inputs: what a QP (the MPC, the
 #: clairvoyant optimum, platoon_gym.qp) can optimise exactly.
@@ -80,18 +80,34 @@ def drive_energy_kj(speed, acceleration, gap_ahead, gap_behind, dt):
     drag = _reduction(_C_AHEAD, gap_ahead) * _reduction(_C_BEHIND, gap_behind)
     sign = 1.0 if speed > 0.0 else (-1.0 if speed < 0.0 else 0.0)
     power = (_MASS * acceleration + sign * (_ROLLING + _AIR * drag * speed * speed)) * speed
-    return max(power, 0.0) * (dt / 1000.0)  # (one division per step, not per truck: see add_follower_terms)
+    return max(power, 0.0) * (dt / 1000.0)  # (one division per step, not per truck: see follower_costs)
 
 
 @inline
-def add_follower_terms(out, k, j, spacing_error, relative_speed, u_applied, acceleration_change, speed, acceleration,
-                       gap_ahead, gap_behind, dt):  # fmt: skip
-    """out[:, k, j] += the unweighted per-follower terms of :data:`FOLLOWER_TERMS`, in that order."""
+def follower_costs(spacing_error, relative_speed, u_applied, acceleration_change, speed, acceleration, gap_ahead,
+                   gap_behind, dt):  # fmt: skip
+    """One follower's unweighted costs, the negatives of :data:`FOLLOWER_TERMS` in that order:
+    (e^2, dV^2, u^2, jerk^2, drive energy [kJ]), as a tuple of floats."""
     # times 1 / dt, which the compiler computes once per step (a division per truck takes the
     # processor as long as a dozen other operations: four of them made the terms a third of the step)
     jerk = acceleration_change * (1.0 / dt)
-    out[0, k, j] -= spacing_error * spacing_error
-    out[1, k, j] -= relative_speed * relative_speed
-    out[2, k, j] -= u_applied * u_applied
-    out[3, k, j] -= jerk * jerk
-    out[4, k, j] -= drive_energy_kj(speed, acceleration, gap_ahead, gap_behind, dt)
+    return (spacing_error * spacing_error, relative_speed * relative_speed, u_applied * u_applied, jerk * jerk,
+            drive_energy_kj(speed, acceleration, gap_ahead, gap_behind, dt))
+
+
+#: The terms of no follower, to which :func:`less` subtracts each follower's costs.
+NO_TERMS = (0.0,) * len(FOLLOWER_TERMS)
+
+
+@inline
+def less(terms, costs):
+    """``terms`` minus ``costs``, term by term (tuples of :func:`follower_costs`' length). The
+    step's sums are tuples so that they stay in registers: an array's would be stored and
+    reloaded for every follower, since the compiler cannot tell them apart from the blocks
+    the step writes."""
+    return (terms[0] - costs[0], terms[1] - costs[1], terms[2] - costs[2], terms[3] - costs[3],
+            terms[4] - costs[4])
+
+
+if len(FOLLOWER_TERMS) != 5:  # pragma: no cover - a developer's reminder
+    raise ImportError("rewards.follower_costs and rewards.less handle five follower terms: update them with FOLLOWER_TERMS")
