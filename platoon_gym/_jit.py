@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 from types import FunctionType
+from typing import Any
 
 import numba
 
@@ -59,16 +60,24 @@ CACHE = os.environ.get("PLATOON_GYM_KERNEL_CACHE", "1") != "0" and _install_cach
 jit = numba.njit(cache=CACHE)
 #: A compiled function that is inlined where compiled code calls it (the per-row parts of the step).
 inline = numba.njit(cache=CACHE, inline="always")
-_threaded = numba.njit(cache=CACHE, parallel=True)
+#: :data:`jit` under numpy's error model, for the step's entry points (and what they inline): a
+#: float division by zero gives inf or nan, where Python's model raises ZeroDivisionError. That
+#: model tests every divisor, and the tests keep the compiler from vectorising a loop that
+#: divides (the step's drive energies, platoon_gym.kernel); no divisor in the step is zero for
+#: valid input, and every quotient is the same.
+step_jit = numba.njit(cache=CACHE, error_model="numpy")
 
 
-def parallel_jit(func: FunctionType) -> numba.core.registry.CPUDispatcher:
-    """A compiled function whose ``prange`` loops run on numba's threads (NUMBA_NUM_THREADS).
+def parallel_jit(func: FunctionType | None = None, *, error_model: str = "python") -> Any:
+    """A compiled function whose ``prange`` loops run on numba's threads (NUMBA_NUM_THREADS);
+    ``@parallel_jit(error_model="numpy")``: under numpy's error model (see :data:`step_jit`).
 
     numba names a cache entry after the function's qualified name and keys it by the
     signature, not by ``parallel``: a function compiled both ways (reset_kernel.start_rows)
     would load whichever compilation was cached first for both. The threaded one is
     compiled from a copy of the function named apart."""
+    if func is None:
+        return lambda f: parallel_jit(f, error_model=error_model)
     copy = FunctionType(func.__code__, func.__globals__, func.__name__, func.__defaults__, func.__closure__)
     copy.__qualname__, copy.__doc__, copy.__kwdefaults__ = f"{func.__qualname__}_threaded", func.__doc__, func.__kwdefaults__
-    return _threaded(copy)
+    return numba.njit(cache=CACHE, parallel=True, error_model=error_model)(copy)

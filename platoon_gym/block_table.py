@@ -2,7 +2,7 @@
 
 numba's dispatcher types and unboxes every array argument of a call from Python
 (about 90 ns each here). Sixteen of the step's arguments are blocks that change
-only when the batch's layout does (:data:`BLOCKS`, with two scratch arrays), and passing them one by one
+only when the batch's layout does (:data:`BLOCKS`, with three scratch arrays), and passing them one by one
 cost about 1.5 us a call: more than a one-platoon step's arithmetic, a tenth of
 the single env's step. :func:`block_table` reads their addresses and shapes
 once per layout into two int64 arrays, and the compiled :func:`unpack` rebuilds
@@ -36,7 +36,7 @@ BLOCKS: tuple[tuple[str, str, int], ...] = (
     ("switch_times", "float64", 2), ("controlled", "int16", 2), ("weights", "float64", 2), ("n_steps", "int64", 1),
     ("scores", "float64", 2), ("flags", "bool_", 2), ("agent_terms", "float64", 3), ("follower_obs", "float64", 3),
     # the one-thread step's scratch (kernel.scratch_shapes): arrays allocated per call took 0.3 us of it
-    ("commands", "float64", 2), ("noise", "float64", 2),
+    ("commands", "float64", 2), ("noise", "float64", 2), ("energies", "float64", 1),
 )
 BLOCK_NAMES = tuple(name for name, _, _ in BLOCKS)
 _MAX_NDIM = max(ndim for _, _, ndim in BLOCKS)

@@ -28,7 +28,7 @@ import numpy as np
 from numba import prange
 
 from platoon_gym import block_table, comm, dynamics, rewards, schema
-from platoon_gym._jit import inline, jit, parallel_jit
+from platoon_gym._jit import inline, jit, parallel_jit, step_jit
 from platoon_gym.actions import action_to_command
 from platoon_gym.scenarios import disturbance_at
 
@@ -178,17 +178,30 @@ def _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader,
 
 
 @inline
-def _own_costs(state, memory, b, i, dt):
-    """Follower i's unweighted costs (rewards.follower_costs)."""
-    behind = state[GAP, b, i + 1] if i + 1 < state.shape[2] else math.inf
+def _drive_energies(state, b, dt, energies):
+    """energies[i] = follower i's drive energy over the step [kJ] (rewards.drive_energy_kj), for
+    i = 1 .. trucks - 1 of row b: a loop without branches or indices read from memory, which
+    the compiler vectorises (under numpy's error model, see platoon_gym._jit.step_jit). One
+    follower at a time, the energy took a fifth of the step."""
+    m = state.shape[2]
+    for i in range(1, m - 1):
+        energies[i] = rewards.drive_energy_kj(state[SPEED, b, i], state[ACCELERATION, b, i], state[GAP, b, i],
+                                              state[GAP, b, i + 1], dt)  # fmt: skip
+    energies[m - 1] = rewards.drive_energy_kj(state[SPEED, b, m - 1], state[ACCELERATION, b, m - 1],
+                                              state[GAP, b, m - 1], math.inf, dt)  # the last has nobody behind
+
+
+@inline
+def _own_costs(state, memory, b, i, dt, energies):
+    """Follower i's unweighted costs (rewards.follower_costs), its energy from :func:`_drive_energies`."""
     return rewards.follower_costs(state[ERROR, b, i], state[SPEED, b, i - 1] - state[SPEED, b, i],
                                   state[APPLIED, b, i], state[ACCELERATION, b, i] - memory[ACC_BEFORE, b, i],
-                                  state[SPEED, b, i], state[ACCELERATION, b, i], state[GAP, b, i], behind, dt)
+                                  energies[i], dt)
 
 
 @inline
 def _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_steps, dt, bound, scores, flags,
-             agent_terms, write_agent_terms):  # fmt: skip
+             agent_terms, write_agent_terms, energies):  # fmt: skip
     n = controlled.shape[1]
     # every follower is controlled (control "all", or ego mode's one follower): controlled[b, j]
     # is j + 1, and a loop over range(1, trucks) lets the compiler drop the checks an index read
@@ -205,13 +218,14 @@ def _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_st
         flags[COLLIDED, b], flags[DIVERGED, b] = collided, diverged
         flags[TERMINATED, b], flags[TRUNCATED, b] = collided or diverged, counters[STEP_COUNT, b] >= n_steps[b]
         collision = -1.0 if collided else 0.0
+        _drive_energies(state, b, dt, energies)
         sums = rewards.NO_TERMS
         if every_follower:
             for i in range(1, state.shape[2]):
-                sums = rewards.less(sums, _own_costs(state, memory, b, i, dt))
+                sums = rewards.less(sums, _own_costs(state, memory, b, i, dt, energies))
         else:
             for j in range(n):
-                sums = rewards.less(sums, _own_costs(state, memory, b, controlled[b, j], dt))
+                sums = rewards.less(sums, _own_costs(state, memory, b, controlled[b, j], dt, energies))
         reward = 0.0
         w = b if weights.shape[0] > 1 else 0  # (one row: every platoon's)
         for k in range(N_FOLLOWER_TERMS):  # means over the controlled followers
@@ -221,7 +235,7 @@ def _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_st
         scores[N_TERMS, b] = reward + weights[w, N_FOLLOWER_TERMS] * collision
         if write_agent_terms:  # each follower's own, unaveraged terms
             for i in range(1, state.shape[2]):
-                own = rewards.less(rewards.NO_TERMS, _own_costs(state, memory, b, i, dt))
+                own = rewards.less(rewards.NO_TERMS, _own_costs(state, memory, b, i, dt, energies))
                 for k in range(N_FOLLOWER_TERMS):
                     agent_terms[k, b, i - 1] = own[k]
                 agent_terms[N_FOLLOWER_TERMS, b, i - 1] = collision
@@ -322,16 +336,16 @@ def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, previo
     baseline followers of ego mode (``use_base``) read ``follower_obs``; ``agent_terms``
     is written where it holds every row, (N_TERMS, batch, trucks - 1). ``scalars`` is
     (dt, mode, bound) as one argument: CPython passes a call of more than 30 arguments
-    as *args, which numba cannot inline; ``scratch`` is (commands, noise) of
+    as *args, which numba cannot inline; ``scratch`` is (commands, noise, energies) of
     :func:`scratch_shapes` (commands: the followers', which the physics reads)."""
     dt, mode, bound = scalars
-    commands, noise = scratch
+    commands, noise, energies = scratch
     write_agent_terms = agent_terms.shape[0] == N_TERMS and agent_terms.shape[1] == state.shape[1]
     _commands(lo, hi, actions, controlled, base_actions, use_base, trucks, commands, counters)
     _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader, w_table, w_count, switch_times,
              commands, dt, mode, in_place)  # fmt: skip
     _rewards(lo, hi, state, memory, platoon, counters, controlled, weights, n_steps, dt, bound, scores, flags,
-             agent_terms, write_agent_terms)  # fmt: skip
+             agent_terms, write_agent_terms, energies)  # fmt: skip
     observe(range(lo, hi), state, memory, messages, trucks, platoon, counters, controlled, obs, previous_obs,
             follower_obs, use_base, dt, False, noise)  # fmt: skip
 
@@ -340,7 +354,7 @@ def _chunk(lo, hi, actions, base_actions, previous, state, in_place, obs, previo
 # thirty array arguments costs about 2 us, as much as a small batch's whole step), and as a
 # call of its own from the threaded step (whose parallel loop must be a single block).
 _chunk_inlined = inline(_chunk)
-_chunk_called = jit(_chunk)
+_chunk_called = step_jit(_chunk)
 
 
 @inline
@@ -352,7 +366,7 @@ def _finite(actions):
     return True
 
 
-@jit
+@step_jit
 def step(actions, base_actions, previous, state, in_place, obs, previous_obs, use_base, block_addresses, block_shapes,
          dt, mode, bound):  # fmt: skip
     """One control period of every active row (see the module docstring); inactive
@@ -364,18 +378,18 @@ def step(actions, base_actions, previous, state, in_place, obs, previous_obs, us
     if not _finite(actions):
         return False
     (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps,
-     scores, flags, agent_terms, follower_obs, commands, noise) = block_table.unpack(block_addresses,
-                                                                                   block_shapes)  # fmt: skip
+     scores, flags, agent_terms, follower_obs, commands, noise, energies) = block_table.unpack(
+        block_addresses, block_shapes)  # fmt: skip
     n_rows = state.shape[1]
     for lo in range(0, n_rows, CHUNK):
         _chunk_inlined(lo, min(lo + CHUNK, n_rows), actions, base_actions, previous, state, in_place, obs,
                        previous_obs, use_base, memory, messages, trucks, platoon, counters, leader, w_table, w_count,
                        switch_times, controlled, weights, n_steps, scores, flags, agent_terms, follower_obs,
-                       (dt, mode, bound), (commands, noise))  # fmt: skip
+                       (dt, mode, bound), (commands, noise, energies))  # fmt: skip
     return True
 
 
-@parallel_jit
+@parallel_jit(error_model="numpy")
 def step_parallel(actions, base_actions, previous, state, in_place, obs, previous_obs, use_base, block_addresses,
                   block_shapes, dt, mode, bound):  # fmt: skip
     """:func:`step` with the chunks shared among numba's threads (NUMBA_NUM_THREADS): rows
@@ -383,12 +397,12 @@ def step_parallel(actions, base_actions, previous, state, in_place, obs, previou
     if not _finite(actions):
         return False
     (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights, n_steps,
-     scores, flags, agent_terms, follower_obs, commands, noise) = block_table.unpack(block_addresses,
-                                                                                   block_shapes)  # fmt: skip
+     scores, flags, agent_terms, follower_obs, commands, noise, energies) = block_table.unpack(
+        block_addresses, block_shapes)  # fmt: skip
     n_rows = state.shape[1]
     for chunk in prange((n_rows + CHUNK - 1) // CHUNK):
         # each chunk's own scratch, shaped as the table's (which one thread uses)
-        scratch = (np.empty_like(commands), np.empty_like(noise))
+        scratch = (np.empty_like(commands), np.empty_like(noise), np.empty_like(energies))
         _chunk_called(chunk * CHUNK, min(chunk * CHUNK + CHUNK, n_rows), actions, base_actions, previous, state,
                       in_place, obs, previous_obs, use_base, memory, messages, trucks, platoon, counters,
                       leader, w_table, w_count, switch_times, controlled, weights, n_steps, scores, flags,
@@ -397,9 +411,9 @@ def step_parallel(actions, base_actions, previous, state, in_place, obs, previou
 
 
 def scratch_shapes(n_trucks: int) -> tuple[tuple[int, ...], ...]:
-    """Shapes of the step's scratch arrays (block_table.BLOCKS' last two): a chunk's follower
-    commands, one row's sensor errors."""
-    return (CHUNK, n_trucks - 1), (len(comm.NOISE_STD), n_trucks)
+    """Shapes of the step's scratch arrays (block_table.BLOCKS' last three): a chunk's follower
+    commands, one row's sensor errors, one row's drive energies."""
+    return (CHUNK, n_trucks - 1), (len(comm.NOISE_STD), n_trucks), (n_trucks,)
 
 
 #: Rows from which :func:`step_parallel` is faster than :func:`step` (threads cost ~20 us to start).

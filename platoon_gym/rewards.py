@@ -84,15 +84,15 @@ def drive_energy_kj(speed, acceleration, gap_ahead, gap_behind, dt):
 
 
 @inline
-def follower_costs(spacing_error, relative_speed, u_applied, acceleration_change, speed, acceleration, gap_ahead,
-                   gap_behind, dt):  # fmt: skip
+def follower_costs(spacing_error, relative_speed, u_applied, acceleration_change, drive_energy, dt):
     """One follower's unweighted costs, the negatives of :data:`FOLLOWER_TERMS` in that order:
-    (e^2, dV^2, u^2, jerk^2, drive energy [kJ]), as a tuple of floats."""
+    (e^2, dV^2, u^2, jerk^2, drive energy [kJ]), as a tuple of floats; ``drive_energy`` is
+    :func:`drive_energy_kj`'s (which the step computes for all followers of a platoon at once)."""
     # times 1 / dt, which the compiler computes once per step (a division per truck takes the
     # processor as long as a dozen other operations: four of them made the terms a third of the step)
     jerk = acceleration_change * (1.0 / dt)
     return (spacing_error * spacing_error, relative_speed * relative_speed, u_applied * u_applied, jerk * jerk,
-            drive_energy_kj(speed, acceleration, gap_ahead, gap_behind, dt))
+            drive_energy)
 
 
 #: The terms of no follower, to which :func:`less` subtracts each follower's costs.

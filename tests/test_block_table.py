@@ -35,12 +35,13 @@ def test_unpack_gives_the_same_arrays_with_write_access():
     def last_elements_then_write(addresses, shapes):
         """Each unpacked block's last element; then writes one element of four blocks."""
         (memory, messages, trucks, platoon, counters, leader, w_table, w_count, switch_times, controlled, weights,
-         n_steps, scores, flags, agent_terms, follower_obs, commands, noise) = block_table.unpack(addresses, shapes)
+         n_steps, scores, flags, agent_terms, follower_obs, commands, noise, energies) = block_table.unpack(
+            addresses, shapes)
         lasts = np.array([memory.ravel()[-1], messages.ravel()[-1], trucks.ravel()[-1], platoon.ravel()[-1],
                           counters.ravel()[-1], leader.ravel()[-1], w_table.ravel()[-1], w_count.ravel()[-1],
                           switch_times.ravel()[-1], controlled.ravel()[-1], weights.ravel()[-1], n_steps.ravel()[-1],
                           scores.ravel()[-1], flags.ravel()[-1], agent_terms.ravel()[-1], follower_obs.ravel()[-1],
-                          commands.ravel()[-1], noise.ravel()[-1]])
+                          commands.ravel()[-1], noise.ravel()[-1], energies.ravel()[-1]])
         memory[0, 0, 0], flags[0, 0], controlled[0, 0], counters[0, 0] = 7.5, True, -3, 1 << 40
         return lasts
 
@@ -83,6 +84,6 @@ def test_the_kernel_and_the_task_take_the_blocks_in_the_declared_order():
     task = PlatoonTask(make_task_config(n_trucks=4), n_platoons=3)
     task.reset_rows(np.arange(3), [np.random.default_rng(k) for k in range(3)], None)
     _, _, blocks = task._kernel_arguments()
-    scratch = dict(zip(("commands", "noise"), task._scratch))  # (kernel.scratch_shapes' order)
+    scratch = dict(zip(("commands", "noise", "energies"), task._scratch))  # (kernel.scratch_shapes' order)
     for name, array in zip(BLOCK_NAMES, blocks):
         assert array is getattr(task.batch, name, None) or array is scratch.get(name) or array is getattr(task, name), name
