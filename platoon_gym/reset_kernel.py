@@ -109,19 +109,23 @@ start_rows_parallel = parallel_jit(_start_rows)
 PARALLEL_RESETS = 12
 
 
-@jit
-def first_observation(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
-                      write_follower_obs, dt, flags, scores):  # fmt: skip
+def _first_observation(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
+                       write_follower_obs, dt, flags, scores):  # fmt: skip
     """The end flags and scores of the listed rows cleared, then their messages, sensor
     readings and observation (after their start, and after their streams are seeded)."""
-    for b in rows:
+    for k in prange(rows.size):
+        b = rows[k]
         for f in range(flags.shape[0]):
             flags[f, b] = False
         for f in range(scores.shape[0]):
             scores[f, b] = 0.0
-    # (first: every row relays and observes anew, none copies a previous observation)
-    observe(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, obs, follower_obs,
-            write_follower_obs, dt, True, np.empty((len(comm.NOISE_STD), state.shape[2])))  # fmt: skip
+        # (first: the row relays and observes anew, it copies no previous observation)
+        observe(rows[k:k + 1], state, memory, messages, trucks, platoon, counters, controlled, obs, obs, follower_obs,
+                write_follower_obs, dt, True, np.empty((len(comm.NOISE_STD), state.shape[2])))  # fmt: skip
+
+
+first_observation = jit(_first_observation)
+first_observation_parallel = parallel_jit(_first_observation)
 
 
 #: reset_rows' ``ego``: every follower is controlled, or the ego is drawn
@@ -130,15 +134,16 @@ NO_EGO, RANDOM_EGO = 0, -1
 
 @jit
 def reset_rows(rows, handles, plan, ego, v_ref, loss_model, noise_std, seed_streams, controlled, obs, follower_obs,
-               write_follower_obs, flags, scores, state, memory, messages, trucks, platoon, counters, leader,
-               permutation, has_params, first_switch, dt, link_parameters):  # fmt: skip
+               write_follower_obs, flags, scores, threaded, state, memory, messages, trucks, platoon, counters,
+               leader, permutation, has_params, first_switch, dt, link_parameters):  # fmt: skip
     """The reset of ``rows`` of one config where only compiled code draws: per row, its
     parameters from the generator behind ``handles[k]`` (``plan``: the config's
     ``PlatoonConfig._draw_plan``, as :func:`platoon_gym.params.realise_rows` draws them),
     its ego (``ego``: the truck index of a fixed one, RANDOM_EGO to draw it as
     ``integers(1, n_trucks)``, NO_EGO where every follower is controlled), then its
     stream's seed if ``seed_streams``; then :func:`start_rows` at ``v_ref`` with
-    no spacing errors and :func:`first_observation`. The arguments from ``state`` on are
+    no spacing errors and :func:`first_observation`, both on numba's threads if ``threaded``
+    (the draws stay on one: each row's in turn). The arguments from ``state`` on are
     PlatoonBatch.begin_reset's. Returns the first k whose leader gains have k3 > 1 (see
     PlatoonTask's warning), or -1."""
     n, m = rows.size, plan[0].shape[2]
@@ -149,11 +154,16 @@ def reset_rows(rows, handles, plan, ego, v_ref, loss_model, noise_std, seed_stre
             controlled[rows[k], 0] = integer_below(handles[k], 1, m) if ego == RANDOM_EGO else ego
     streams = np.empty(n if seed_streams else 0, dtype=np.int64)
     int64_seeds(handles, streams)
-    start_rows(rows, values, gains, order, np.full(n, v_ref), np.zeros((n, m)), loss_model, noise_std, streams, state,
-               memory, messages, trucks, platoon, counters, leader, permutation, has_params, first_switch, dt,
-               link_parameters)  # fmt: skip
-    first_observation(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
-                      write_follower_obs, dt, flags, scores)  # fmt: skip
+    start = (values, gains, order, np.full(n, v_ref), np.zeros((n, m)), loss_model, noise_std, streams, state, memory,
+             messages, trucks, platoon, counters, leader, permutation, has_params, first_switch, dt, link_parameters)
+    if threaded:
+        start_rows_parallel(rows, *start)
+        first_observation_parallel(rows, state, memory, messages, trucks, platoon, counters, controlled, obs,
+                                   follower_obs, write_follower_obs, dt, flags, scores)  # fmt: skip
+    else:
+        start_rows(rows, *start)
+        first_observation(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
+                          write_follower_obs, dt, flags, scores)  # fmt: skip
     for k in range(n):
         if gains[k, 2] > 1.0:
             return k

@@ -40,9 +40,9 @@ class TaskResets:
         out, e.g. an autoreset right after a step).
 
         Where only compiled code draws (TaskConfig.draws_only_compiled and a scenario that
-        draws nothing) and fewer than reset_kernel.PARALLEL_RESETS rows of one config
-        reset, the reset is one compiled call (reset_kernel.reset_rows): the single env's
-        randomised reset, and most autoresets of a vector env."""
+        draws nothing) and the rows share one config, the reset is one compiled call
+        (reset_kernel.reset_rows, on numba's threads from reset_kernel.PARALLEL_RESETS rows):
+        the single env's randomised reset, and a vector env's autoresets."""
         rows = np.asarray(rows, dtype=np.intp)
         index = row_index(rows)
         groups = self._groups(rows, options)  # validates every option first
@@ -65,10 +65,9 @@ class TaskResets:
 
     def _compiled_reset_disturbance(self, groups: list[tuple], rows: np.ndarray) -> Disturbance | None:
         """The one disturbance of every row where the reset can be one compiled call
-        (reset_kernel.reset_rows): one group of rows, too few for the threaded start, and
-        nothing drawn outside compiled code (a scenario that draws nothing, see
-        TaskConfig.draws_only_compiled); else None."""
-        if len(groups) != 1 or rows.size >= reset_kernel.PARALLEL_RESETS or not groups[0][0].draws_only_compiled:
+        (reset_kernel.reset_rows): one group of rows, and nothing drawn outside compiled code
+        (a scenario that draws nothing, see TaskConfig.draws_only_compiled); else None."""
+        if len(groups) != 1 or not groups[0][0].draws_only_compiled:
             return None
         return self._compiled_scenario(groups[0][1], rows)
 
@@ -82,7 +81,8 @@ class TaskResets:
         first_k3_above_one = reset_kernel.reset_rows(
             rows, self._handles[index], cfg.platoon._draw_plan, ego, cfg.platoon.v_ref, cfg.loss_model_index,
             cfg.sensor_noise_std, cfg.draws_while_stepping, self.controlled, obs, self.follower_obs,
-            self.follower_policy is not None, self.flags, self.scores, *b.begin_reset(rows, disturbance))
+            self.follower_policy is not None, self.flags, self.scores, rows.size >= reset_kernel.PARALLEL_RESETS,
+            *b.begin_reset(rows, disturbance))
         if first_k3_above_one >= 0 and not self._warned_leader_zero:  # see the warning
             row = rows[first_k3_above_one]
             gains = b.platoon[[kernel.K1, kernel.K2, kernel.K3], row]
@@ -119,9 +119,10 @@ class TaskResets:
             self.batch.set_rows(group_rows, realised, np.full(group_rows.size, cfg.platoon.v_ref), disturbances,
                                 errors, cfg.loss_model_index, cfg.sensor_noise_std, streams)  # fmt: skip
         b = self.batch
-        reset_kernel.first_observation(rows, b.state, b.memory, b.messages, b.trucks, b.platoon, b.counters,
-                                       self.controlled, obs, self.follower_obs, self.follower_policy is not None, b.dt,
-                                       self.flags, self.scores)  # fmt: skip
+        first = (reset_kernel.first_observation_parallel if rows.size >= reset_kernel.PARALLEL_RESETS
+                 else reset_kernel.first_observation)
+        first(rows, b.state, b.memory, b.messages, b.trucks, b.platoon, b.counters, self.controlled, obs,
+              self.follower_obs, self.follower_policy is not None, b.dt, self.flags, self.scores)
 
     def _keep_generators(self, rows: np.ndarray, rngs: Sequence[np.random.Generator]) -> None:
         """Each row's generator is now rngs[k]; its platoon_gym.draws handles are read again only

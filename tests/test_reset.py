@@ -45,15 +45,15 @@ def _arrays(task: PlatoonTask) -> dict[str, np.ndarray]:
 def test_the_reset_in_one_compiled_call_equals_the_reset_group_by_group(kwargs, monkeypatch):
     config = make_task_config(**kwargs)
     assert config.draws_only_compiled
-    n = 6
+    n = reset_kernel.PARALLEL_RESETS + 2  # the first reset is threaded, the others are not
     compiled, grouped = PlatoonTask(config, n), PlatoonTask(config, n)
     monkeypatch.setattr(grouped, "_compiled_reset_disturbance", lambda groups, rows: None)  # group by group
     calls = []
     one_call = reset_kernel.reset_rows
-    monkeypatch.setattr(reset_kernel, "reset_rows", lambda *a: calls.append(len(a[0])) or one_call(*a))
+    monkeypatch.setattr(reset_kernel, "reset_rows", lambda *a: calls.append((len(a[0]), a[14])) or one_call(*a))
     rngs = {id(task): [np.random.default_rng(100 + k) for k in range(n)] for task in (compiled, grouped)}
-    actions = np.random.default_rng(0).uniform(-0.5, 0.5, (40, n, compiled.n_controlled))
-    for round_, rows in enumerate(([0, 1, 2, 3, 4, 5][:reset_kernel.PARALLEL_RESETS - 1], [4, 1], [2], [5, 0, 3])):
+    actions = np.random.default_rng(0).uniform(-0.5, 0.5, (50, n, compiled.n_controlled))
+    for round_, rows in enumerate((list(range(n))[::-1], [4, 1], [2], [5, 0, 3], list(range(1, n, 2)))):
         rows = np.array(rows)
         for task in (compiled, grouped):
             task.reset_rows(rows, [rngs[id(task)][r] for r in rows])
@@ -66,7 +66,8 @@ def test_the_reset_in_one_compiled_call_equals_the_reset_group_by_group(kwargs, 
                 task.advance(actions[10 * round_ + k])
             np.testing.assert_array_equal(compiled.last_obs, grouped.last_obs)
             np.testing.assert_array_equal(compiled.scores, grouped.scores)
-    assert calls == [6, 2, 1, 3]  # every reset of `compiled` took the one call
+    # every reset of `compiled` took the one call, on numba's threads from PARALLEL_RESETS rows
+    assert calls == [(n, True), (2, False), (1, False), (3, False), (n // 2, n // 2 >= reset_kernel.PARALLEL_RESETS)]
 
 
 def test_a_reset_that_draws_in_python_goes_group_by_group(monkeypatch):
