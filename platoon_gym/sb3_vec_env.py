@@ -103,6 +103,8 @@ class PlatoonSB3VecEnv(VecEnv):
         action_space = gym.spaces.Box(-1.0, 1.0, shape=(n_obs_rows,), dtype=np.float32)
         self._generators: list[np.random.Generator | None] = [None] * n
         self._actions: np.ndarray | None = None
+        # float64 actions converted from a policy's float32 ones (vector_env.numeric_actions); a step reads them
+        self._action_buffer = np.empty((n * self.per_platoon, *action_space.shape))
         self._was_reset = False
         self._renderer = None
         self.observation_space, self.action_space = observation_space, action_space
@@ -145,7 +147,7 @@ class PlatoonSB3VecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         shape = (self.num_envs, *self.action_space.shape)
-        array = numeric_actions(actions, shape)
+        array = numeric_actions(actions, shape, self._action_buffer)
         if array.size != int(np.prod(shape)) or array.ndim > len(shape):
             raise ValueError(f"actions must have shape {shape} (sub-envs, rows), got shape {array.shape}")
         self._actions = array.reshape(self.task.batch.n_platoons, -1)

@@ -194,8 +194,8 @@ class PlatoonTask(TaskResets):
         links = self._links(rows, publish)
         return self._assemble(b.time[rows], state, self._with_link_parameters(trucks, publish),
                               b.platoon[kernel.DISTURBANCE, rows].copy(), self.flags[:, rows].copy(),
-                              self.scores[:, rows].copy(), self.controlled[rows, 0].astype(np.int64) + 1,
-                              links)  # fmt: skip
+                              self.scores[:, rows].copy(),
+                              self.controlled[rows, 0].astype(np.int64) + 1 if self._ego else None, links)  # fmt: skip
 
     def info(self, row: int) -> dict[str, Any]:
         """``info`` of one platoon: per-truck arrays (new every call, as Gymnasium asks:

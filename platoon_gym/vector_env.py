@@ -144,6 +144,7 @@ class PlatoonVectorEnv(VectorEnv):
         self._generators: list[np.random.Generator | None] = [None] * self.num_envs
         self._seeds: list[int | None] = [None] * self.num_envs
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._actions = np.empty(self.action_space.shape)  # see numeric_actions (read by the step, never handed out)
         self._needs_reset = True
         self._renderer = None
         self._all_present: np.ndarray | None = None
@@ -192,7 +193,7 @@ class PlatoonVectorEnv(VectorEnv):
     def step(self, actions):
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
-        actions = numeric_actions(actions, self.action_space.shape)
+        actions = numeric_actions(actions, self.action_space.shape, self._actions)
         if actions.shape != self.action_space.shape:
             raise ValueError(f"actions must have shape {self.action_space.shape}, got {actions.shape}")
         resets = self._autoreset.any()
@@ -234,8 +235,16 @@ class PlatoonVectorEnv(VectorEnv):
             self._renderer = None
 
 
-def numeric_actions(actions: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """``actions`` as float64, or a ValueError naming them (a cast would drop an imaginary part)."""
+def numeric_actions(actions: Any, shape: tuple[int, ...], out: np.ndarray | None = None) -> np.ndarray:
+    """``actions`` as float64, or a ValueError naming them (a cast would drop an imaginary part).
+    ``out``: a float64 buffer of ``shape`` that an array of ``shape`` and another real dtype
+    (a Box's float32 samples, a policy's output) is converted into, and which the caller may
+    reuse: a new array that large each step comes from fresh pages (malloc hands freed ones
+    back to the system)."""
+    if (out is not None and type(actions) is np.ndarray and actions.shape == out.shape
+            and actions.dtype.kind in "biuf" and actions.dtype != np.float64):  # fmt: skip
+        np.copyto(out, actions)
+        return out
     try:
         if np.iscomplexobj(actions):
             raise TypeError

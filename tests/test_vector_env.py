@@ -327,3 +327,25 @@ def test_batch_rollout_equals_single_rollouts_row_by_row():
             k = int(result.lengths[i])
             assert np.isnan(result.trajectory.reward[i, k:]).all()
     assert result.trajectory.terminated.any() and len(set(result.lengths.tolist())) > 1  # early ends are masked
+
+
+def test_actions_of_every_real_dtype_step_as_their_float64_values():
+    """float32 (a Box's samples), integer and boolean actions are converted into a buffer the
+    env reuses: each steps as the same values in float64, across autoresets, and the caller's
+    array is left as it was."""
+    envs = [PlatoonVectorEnv(6, **ENV_IDS["PlatoonGym/Heterogeneous-v1"]) for _ in range(2)]
+    for e in envs:
+        e.reset(seed=4)
+    rng = np.random.default_rng(0)
+    ends = 0
+    for k in range(80):
+        given = [(rng.uniform(-1, 1, envs[0].action_space.shape) * 0.9).astype(np.float32),
+                 rng.integers(-1, 2, envs[0].action_space.shape), np.ones(envs[0].action_space.shape, dtype=bool)][k % 3]
+        kept = given.copy()
+        outs = [e.step(a) for e, a in zip(envs, (given, given.astype(np.float64)))]
+        np.testing.assert_array_equal(given, kept)
+        for one, other in zip(*outs):
+            assert data_equivalence(one, other)
+        ends += int(np.count_nonzero(outs[0][2] | outs[0][3]))
+    assert ends > 0  # (6 here)
+    assert not np.shares_memory(envs[0]._actions, outs[0][0])
