@@ -194,8 +194,7 @@ class PlatoonBatch:
         (int64 seeds; None: the rows draw nothing while stepping)."""
         rows = np.asarray(rows, dtype=np.int64)
         noise = _NO_NOISE if noise_std is None else np.asarray(noise_std, dtype=np.float64)
-        threads = rows.size >= reset_kernel.PARALLEL_RESETS
-        start = reset_kernel.start_rows_parallel if threads else reset_kernel.start_rows
+        start = reset_kernel.start_rows_parallel if reset_kernel.threaded(rows.size) else reset_kernel.start_rows
         start(rows, realised.values, realised.gains, realised.permutation, v_ref, initial_spacing_error,
               int(loss_model), noise, _NO_STREAMS if streams is None else streams,
               *self.begin_reset(rows, disturbances))  # fmt: skip

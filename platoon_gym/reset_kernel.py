@@ -109,6 +109,11 @@ start_rows_parallel = parallel_jit(_start_rows)
 PARALLEL_RESETS = 12
 
 
+def threaded(n_rows: int) -> bool:
+    """Whether a reset of ``n_rows`` rows runs its start and first observation on numba's threads."""
+    return n_rows >= PARALLEL_RESETS
+
+
 def _first_observation(rows, state, memory, messages, trucks, platoon, counters, controlled, obs, follower_obs,
                        write_follower_obs, dt, flags, scores):  # fmt: skip
     """The end flags and scores of the listed rows cleared, then their messages, sensor

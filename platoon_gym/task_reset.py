@@ -81,7 +81,7 @@ class TaskResets:
         first_k3_above_one = reset_kernel.reset_rows(
             rows, self._handles[index], cfg.platoon._draw_plan, ego, cfg.platoon.v_ref, cfg.loss_model_index,
             cfg.sensor_noise_std, cfg.draws_while_stepping, self.controlled, obs, self.follower_obs,
-            self.follower_policy is not None, self.flags, self.scores, rows.size >= reset_kernel.PARALLEL_RESETS,
+            self.follower_policy is not None, self.flags, self.scores, reset_kernel.threaded(rows.size),
             *b.begin_reset(rows, disturbance))
         if first_k3_above_one >= 0 and not self._warned_leader_zero:  # see the warning
             row = rows[first_k3_above_one]
@@ -119,8 +119,8 @@ class TaskResets:
             self.batch.set_rows(group_rows, realised, np.full(group_rows.size, cfg.platoon.v_ref), disturbances,
                                 errors, cfg.loss_model_index, cfg.sensor_noise_std, streams)  # fmt: skip
         b = self.batch
-        first = (reset_kernel.first_observation_parallel if rows.size >= reset_kernel.PARALLEL_RESETS
-                 else reset_kernel.first_observation)
+        threaded = reset_kernel.threaded(rows.size)
+        first = reset_kernel.first_observation_parallel if threaded else reset_kernel.first_observation
         first(rows, b.state, b.memory, b.messages, b.trucks, b.platoon, b.counters, self.controlled, obs,
               self.follower_obs, self.follower_policy is not None, b.dt, self.flags, self.scores)
 
