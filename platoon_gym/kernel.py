@@ -180,9 +180,9 @@ def _physics(lo, hi, previous, state, memory, trucks, platoon, counters, leader,
 @inline
 def _drive_energies(state, b, dt, energies):
     """energies[i] = follower i's drive energy over the step [kJ] (rewards.drive_energy_kj), for
-    i = 1 .. trucks - 1 of row b: a loop without branches or indices read from memory, which
-    the compiler vectorises (under numpy's error model, see platoon_gym._jit.step_jit). One
-    follower at a time, the energy took a fifth of the step."""
+    i = 1 .. trucks - 1 of row b: a loop without indices read from memory, whose branches the
+    compiler turns into selects and which it then vectorises (under numpy's error model, see
+    platoon_gym._jit.step_jit). One follower at a time, the energy took a fifth of the step."""
     m = state.shape[2]
     for i in range(1, m - 1):
         energies[i] = rewards.drive_energy_kj(state[SPEED, b, i], state[ACCELERATION, b, i], state[GAP, b, i],
