@@ -70,6 +70,32 @@ def test_the_reset_in_one_compiled_call_equals_the_reset_group_by_group(kwargs, 
     assert calls == [(n, True), (2, False), (1, False), (3, False), (n // 2, n // 2 >= reset_kernel.PARALLEL_RESETS)]
 
 
+@pytest.mark.parametrize("kwargs", [CASES["a random ego, degraded"], CASES["drawn per truck, sorted descending"]])
+def test_rows_that_share_a_generator_draw_in_turn_in_a_threaded_reset(kwargs, monkeypatch):
+    """Rows that share a generator draw from it in turn in the threaded reset too: parameters
+    row after row, then egos, then stream seeds, as the reset group by group draws them (a
+    reset that drew on several threads would interleave them: the draws stay on one)."""
+    config = make_task_config(**kwargs)
+    n = reset_kernel.PARALLEL_RESETS + 3
+    compiled, grouped = PlatoonTask(config, n), PlatoonTask(config, n)
+    monkeypatch.setattr(grouped, "_compiled_reset_disturbance", lambda groups, rows: None)
+    calls = []
+    one_call = reset_kernel.reset_rows
+    monkeypatch.setattr(reset_kernel, "reset_rows", lambda *a: calls.append(a[14]) or one_call(*a))
+    shared = {id(task): np.random.default_rng(7) for task in (compiled, grouped)}
+    mixed = {id(task): [np.random.default_rng(8 + k % 2) for k in range(n)] for task in (compiled, grouped)}
+    for rngs in (shared, mixed):  # one generator for all rows; two, each for every other row
+        for task in (compiled, grouped):
+            given = rngs[id(task)]
+            task.reset_rows(np.arange(n), given if isinstance(given, list) else [given] * n)
+        for name, a in _arrays(grouped).items():
+            np.testing.assert_array_equal(_arrays(compiled)[name], a, err_msg=name)
+        ours, theirs = (rngs[id(task)] for task in (compiled, grouped))
+        for a, b in zip(*(r if isinstance(r, list) else [r] for r in (ours, theirs))):
+            assert a.bit_generator.state == b.bit_generator.state
+    assert calls == [True, True]
+
+
 def test_a_reset_that_draws_in_python_goes_group_by_group(monkeypatch):
     """A scenario that draws from the generator, initial spacing errors: numpy's own draws,
     between the parameters' and the stream's, keep the reset group by group."""
