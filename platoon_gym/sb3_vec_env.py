@@ -44,7 +44,7 @@ from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from platoon_gym.observation import N_FEATURES
-from platoon_gym.vector_env import make_batch_task, numeric_actions
+from platoon_gym.vector_env import NumericActions, make_batch_task
 
 AGENT_MODES = ("platoon", "follower")
 INFO_MODES = ("full", "minimal")
@@ -103,8 +103,7 @@ class PlatoonSB3VecEnv(VecEnv):
         action_space = gym.spaces.Box(-1.0, 1.0, shape=(n_obs_rows,), dtype=np.float32)
         self._generators: list[np.random.Generator | None] = [None] * n
         self._actions: np.ndarray | None = None
-        # float64 actions converted from a policy's float32 ones (vector_env.numeric_actions); a step reads them
-        self._action_buffer = np.empty((n * self.per_platoon, *action_space.shape))
+        self._numeric_actions = NumericActions((n * self.per_platoon, *action_space.shape))
         self._was_reset = False
         self._renderer = None
         self.observation_space, self.action_space = observation_space, action_space
@@ -147,7 +146,7 @@ class PlatoonSB3VecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         shape = (self.num_envs, *self.action_space.shape)
-        array = numeric_actions(actions, shape, self._action_buffer)
+        array = self._numeric_actions(actions)
         if array.size != int(np.prod(shape)) or array.ndim > len(shape):
             raise ValueError(f"actions must have shape {shape} (sub-envs, rows), got shape {array.shape}")
         self._actions = array.reshape(self.task.batch.n_platoons, -1)

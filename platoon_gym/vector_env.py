@@ -144,7 +144,7 @@ class PlatoonVectorEnv(VectorEnv):
         self._generators: list[np.random.Generator | None] = [None] * self.num_envs
         self._seeds: list[int | None] = [None] * self.num_envs
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-        self._actions = np.empty(self.action_space.shape)  # see numeric_actions (read by the step, never handed out)
+        self._numeric_actions = NumericActions(self.action_space.shape)
         self._needs_reset = True
         self._renderer = None
         self._all_present: np.ndarray | None = None
@@ -193,7 +193,7 @@ class PlatoonVectorEnv(VectorEnv):
     def step(self, actions):
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
-        actions = numeric_actions(actions, self.action_space.shape, self._actions)
+        actions = self._numeric_actions(actions)
         if actions.shape != self.action_space.shape:
             raise ValueError(f"actions must have shape {self.action_space.shape}, got {actions.shape}")
         resets = self._autoreset.any()
@@ -235,22 +235,33 @@ class PlatoonVectorEnv(VectorEnv):
             self._renderer = None
 
 
-def numeric_actions(actions: Any, shape: tuple[int, ...], out: np.ndarray | None = None) -> np.ndarray:
-    """``actions`` as float64, or a ValueError naming them (a cast would drop an imaginary part).
-    ``out``: a float64 buffer of ``shape`` that an array of ``shape`` and another real dtype
-    (a Box's float32 samples, a policy's output) is converted into, and which the caller may
-    reuse: a new array that large each step comes from fresh pages (malloc hands freed ones
-    back to the system)."""
-    if (out is not None and type(actions) is np.ndarray and actions.shape == out.shape
-            and actions.dtype.kind in "biuf" and actions.dtype != np.float64):  # fmt: skip
-        np.copyto(out, actions)
-        return out
-    try:
-        if np.iscomplexobj(actions):
-            raise TypeError
-        return np.asarray(actions, dtype=np.float64)
-    except (TypeError, ValueError, OverflowError):
-        raise ValueError(f"actions must be real numbers with shape {shape}, got {actions!r}") from None
+class NumericActions:
+    """Actions as float64, or a ValueError naming them (a cast would drop an imaginary part).
+
+    An array of ``shape`` and another real dtype (a Box's float32 samples, a policy's output)
+    is converted into one buffer that every later step reuses: a new array that large each step
+    comes from fresh pages (malloc hands freed ones back to the system). The buffer is made at
+    the first such array, not before: made up front it pinned heap pages that a float64 caller
+    never uses (1.1 MB more peak memory at 16384 x 10). What a call returns is valid until the
+    next call."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        self.shape = tuple(shape)
+        self._buffer: np.ndarray | None = None
+
+    def __call__(self, actions: Any) -> np.ndarray:
+        if (type(actions) is np.ndarray and actions.shape == self.shape
+                and actions.dtype.kind in "biuf" and actions.dtype != np.float64):  # fmt: skip
+            if self._buffer is None:
+                self._buffer = np.empty(self.shape)
+            np.copyto(self._buffer, actions)
+            return self._buffer
+        try:
+            if np.iscomplexobj(actions):
+                raise TypeError
+            return np.asarray(actions, dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f"actions must be real numbers with shape {self.shape}, got {actions!r}") from None
 
 
 def _lean_batch_space(space: gym.spaces.Box, n: int) -> gym.spaces.Box:

@@ -24,7 +24,7 @@ from platoon_gym.observation import N_FEATURES
 from platoon_gym.registration import ENV_IDS
 from platoon_gym.rewards import REWARD_TERMS
 from platoon_gym.rollout import rollout
-from platoon_gym.vector_env import PlatoonVectorEnv
+from platoon_gym.vector_env import NumericActions, PlatoonVectorEnv
 
 ALL_IDS = sorted(ENV_IDS)
 
@@ -348,4 +348,20 @@ def test_actions_of_every_real_dtype_step_as_their_float64_values():
             assert data_equivalence(one, other)
         ends += int(np.count_nonzero(outs[0][2] | outs[0][3]))
     assert ends > 0  # (6 here)
-    assert not np.shares_memory(envs[0]._actions, outs[0][0])
+    assert not np.shares_memory(envs[0]._numeric_actions._buffer, outs[0][0])
+
+
+def test_numeric_actions_make_their_buffer_only_for_another_dtype():
+    """float64 actions pass through as they are and no buffer is made (one made up front raised
+    the peak memory of a float64 caller); float32 ones are converted into one buffer, reused."""
+    convert = NumericActions((3, 2))
+    given = np.arange(6.0).reshape(3, 2)
+    assert convert(given) is given and convert._buffer is None
+    np.testing.assert_array_equal(convert([[0, 1], [2, 3], [4, 5]]), given)
+    assert convert._buffer is None  # a list is converted anew, not into the buffer
+    first = convert(given.astype(np.float32))
+    assert first.dtype == np.float64 and first is convert._buffer
+    np.testing.assert_array_equal(first, given)
+    assert convert(np.ones((3, 2), dtype=np.int8)) is first and (first == 1).all()
+    with pytest.raises(ValueError, match=r"actions must be real numbers with shape \(3, 2\)"):
+        convert(np.ones((3, 2), dtype=complex))
