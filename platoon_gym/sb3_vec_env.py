@@ -145,7 +145,7 @@ class PlatoonSB3VecEnv(VecEnv):
         super().set_options(dict(options) if isinstance(options, Mapping) else options)
 
     def step_async(self, actions: np.ndarray) -> None:
-        shape = (self.num_envs, *self.action_space.shape)
+        shape = self._numeric_actions.shape  # (sub-envs, rows)
         array = self._numeric_actions(actions)
         if array.size != int(np.prod(shape)) or array.ndim > len(shape):
             raise ValueError(f"actions must have shape {shape} (sub-envs, rows), got shape {array.shape}")

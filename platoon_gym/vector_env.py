@@ -241,9 +241,9 @@ class NumericActions:
     An array of ``shape`` and another real dtype (a Box's float32 samples, a policy's output)
     is converted into one buffer that every later step reuses: a new array that large each step
     comes from fresh pages (malloc hands freed ones back to the system). The buffer is made at
-    the first such array, not before: made up front it pinned heap pages that a float64 caller
-    never uses (1.1 MB more peak memory at 16384 x 10). What a call returns is valid until the
-    next call."""
+    the first such array, not before: made up front, it raised the peak memory of a float64
+    caller, who never writes it, by 1.1 MB at 16384 x 10 (measured with and without it). What a
+    call returns is valid until the next call."""
 
     def __init__(self, shape: tuple[int, ...]):
         self.shape = tuple(shape)
